@@ -1,0 +1,202 @@
+"""The ``asmcgen`` command: derive, simulate (and, in later stages, generate and verify).
+
+Every user error (bad parameter file, bad override, unknown scenario, unwritable output)
+ends in one line ``asmcgen: error: ...`` on stderr and exit status 2, without a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+from typing import Sequence
+
+from codegen import __version__
+from codegen.params import ConfigError, Params, load_params
+
+CONTROLLER_CHOICES = ("pid", "smc", "asmc_dob", "all")
+CONTROLLER_LABELS = {"pid": "PID", "smc": "SMC", "asmc_dob": "ASMC-DOB"}
+
+# Paper, Table 2 (simulation and experiment, "control error", N) and chattering words.
+PAPER_TABLE2 = {
+    "pid": {"sim_error_n": 12.58, "exp_error_n": 13.92, "chattering": "small"},
+    "smc": {"sim_error_n": 6.82, "exp_error_n": 7.34, "chattering": "large"},
+    "asmc_dob": {"sim_error_n": 3.46, "exp_error_n": 4.28, "chattering": "smaller"},
+}
+
+
+class UserError(Exception):
+    pass
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="FILE", help="parameter file (default: the packaged one)")
+    p.add_argument("--set", dest="overrides", metavar="SECTION.KEY=VALUE", action="append",
+                   default=[], help="override one value; repeatable")
+
+
+def _controllers(choice: str) -> tuple[str, ...]:
+    return ("pid", "smc", "asmc_dob") if choice == "all" else (choice,)
+
+
+def _load(args: argparse.Namespace) -> Params:
+    return load_params(args.config, args.overrides)
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    """Write to a temporary file beside ``path``, then rename: never a half-written file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+# -- simulate -------------------------------------------------------------------------------
+ROWS = (
+    ("ss_rms_error_n", "steady-state RMS force error (N)", "{:.4f}"),
+    ("ss_peak_error_n", "steady-state peak force error (N)", "{:.4f}"),
+    ("ss_mean_error_n", "steady-state mean force error (N)", "{:+.4f}"),
+    ("tracking_peak_error_n", "peak error vs prefiltered ref (N)", "{:.3f}"),
+    ("overshoot_pct", "overshoot (%)", "{:.3f}"),
+    ("rise_time_s", "rise time 10-90 % (s)", "{:.4f}"),
+    ("settling_time_s", "settling time 2 % (s)", "{:.4f}"),
+    ("iae_n_s", "IAE (N*s)", "{:.3f}"),
+    ("chattering_tv_per_s", "chattering TV(u)/s (N*m/s)", "{:.2f}"),
+)
+
+
+def format_table(scenario: str, summary: str, metrics: dict[str, dict[str, float]],
+                 paper: bool) -> str:
+    names = list(metrics)
+    width = 36
+    lines = [f"scenario {scenario}: {summary}", ""]
+    lines.append(f"{'metric':<{width}}" + "".join(f"{CONTROLLER_LABELS[n]:>12}" for n in names))
+    for key, label, fmt in ROWS:
+        cells = []
+        for n in names:
+            v = metrics[n][key]
+            cells.append(f"{'never' if v == float('inf') else fmt.format(v):>12}")
+        lines.append(f"{label:<{width}}" + "".join(cells))
+    if paper:
+        lines.append(f"{'paper Table 2, control error sim (N)':<{width}}"
+                     + "".join(f"{PAPER_TABLE2[n]['sim_error_n']:>12.2f}" for n in names))
+        lines.append(f"{'paper Table 2, control error exp (N)':<{width}}"
+                     + "".join(f"{PAPER_TABLE2[n]['exp_error_n']:>12.2f}" for n in names))
+        lines.append(f"{'paper Table 2, chattering':<{width}}"
+                     + "".join(f"{PAPER_TABLE2[n]['chattering']:>12}" for n in names))
+    return "\n".join(lines)
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from firmware_sim.scenarios import SCENARIOS
+
+    if args.list:
+        for name, summary in SCENARIOS.items():
+            print(f"{name:<12} {summary}")
+        return 0
+    if args.scenario not in SCENARIOS:
+        raise UserError(f"--scenario '{args.scenario}': expected one of {', '.join(SCENARIOS)}")
+    params = _load(args)
+
+    from firmware_sim.closed_loop import simulate
+    from firmware_sim.metrics import metrics_for_json, trace_metrics
+
+    traces = [simulate(params, args.scenario, c, impl=args.impl)
+              for c in _controllers(args.controller)]
+    metrics = {tr.controller: trace_metrics(tr) for tr in traces}
+    table = format_table(args.scenario, SCENARIOS[args.scenario], metrics,
+                         paper=args.scenario == "paper-step")
+    print(table)
+
+    out = Path(args.out) if args.out else None
+    json_path = Path(args.json) if args.json else (out / f"{args.scenario}.json" if out else None)
+    plot_dir = Path(args.plot) if args.plot else out
+    if json_path is not None:
+        doc = {
+            "scenario": args.scenario,
+            "impl": args.impl,
+            "parameters_sha256": params.sha256(),
+            "controllers": {n: metrics_for_json(m) for n, m in metrics.items()},
+        }
+        _atomic_write(json_path, (json.dumps(doc, indent=2, sort_keys=False) + "\n").encode())
+        print(f"\nmetrics: {json_path}")
+    if out is not None:
+        report = out / f"{args.scenario}_report.txt"
+        _atomic_write(report, (table + "\n").encode())
+        print(f"report:  {report}")
+    if plot_dir is not None:
+        from firmware_sim.plots import write_plots
+
+        paths = write_plots(traces, plot_dir)
+        print(f"plots:   {', '.join(str(p) for p in paths)}")
+    return 0
+
+
+# -- derive ---------------------------------------------------------------------------------
+def cmd_derive(args: argparse.Namespace) -> int:
+    params = _load(args)
+    from codegen.derive_report import derive_report
+
+    print(derive_report(params, _controllers(args.controller), args.method
+                        or params["controller.discretisation"], latex=args.latex))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="asmcgen", description=__doc__.splitlines()[0])
+    p.add_argument("--version", action="version", version=f"asmcgen {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    s = sub.add_parser("simulate", help="closed-loop simulation of the controllers")
+    _add_config_args(s)
+    s.add_argument("--scenario", default="paper-step", help="scenario name (see --list)")
+    s.add_argument("--list", action="store_true", help="list the scenarios and exit")
+    s.add_argument("--controller", choices=CONTROLLER_CHOICES, default="all")
+    s.add_argument("--impl", choices=("python",), default="python",
+                   help="controller implementation in the loop")
+    s.add_argument("--out", default="results", metavar="DIR",
+                   help="folder for the JSON metrics, the report and the plots (default: "
+                        "results); '' writes nothing unless --json/--plot say so")
+    s.add_argument("--json", metavar="FILE", help="write the metrics here")
+    s.add_argument("--plot", metavar="DIR", help="write the PNG plots here")
+    s.set_defaults(func=cmd_simulate)
+
+    d = sub.add_parser("derive", help="print the continuous and discrete equations")
+    _add_config_args(d)
+    d.add_argument("--controller", choices=CONTROLLER_CHOICES, default="all")
+    d.add_argument("--method", choices=("euler", "tustin"),
+                   help="discretisation (default: controller.discretisation)")
+    d.add_argument("--latex", action="store_true", help="print LaTeX instead of text")
+    d.set_defaults(func=cmd_derive)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (ConfigError, UserError) as exc:
+        print(f"asmcgen: error: {exc}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:  # output piped into head & co.: stop quietly
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+    except OSError as exc:
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"asmcgen: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,313 @@
+"""The discrete system: the plain data object every later stage consumes.
+
+A controller is written as a continuous law (:class:`ContinuousLaw`): outputs as expressions of
+inputs, states and parameters, and the time derivative of every state. :func:`discretise` turns
+it into a :class:`DiscreteSystem` for a fixed sample time:
+
+1. outputs are computed from the present state and inputs;
+2. then the next state is computed from the present state, the inputs and the outputs.
+
+Discretisation methods (``method``):
+
+``euler``
+    forward Euler for every state: ``x+ = x + Ts * f(x, w)``.
+``tustin``
+    for the states whose derivative is linear in their own block of states (prefilter,
+    observer): the trapezoidal rule ``x+ = x + Ts/2 (f(x, w) + f(x+, w))`` solved for ``x+``,
+    with the inputs ``w`` held over the sample. Its poles are Tustin's map
+    ``z = (1 + s Ts/2) / (1 - s Ts/2)``, stable for every stable ``s``. States whose derivative
+    does not depend on any state (pure integrators) and nonlinear ones (the adaptive gain) use
+    forward Euler, where the two rules agree or the trapezoid has no closed form.
+
+A state may carry a *freeze* condition (a SymPy boolean): while it holds the state keeps its
+value (integral and gain adaptation frozen under torque saturation), and a *clamp* (lo, hi).
+
+Parameters are symbols; products of parameters that the step needs (``A*lambda**2``, the
+Tustin coefficients) are hoisted into *coefficients*, computed once at generation time, so a
+step has no division and no parameter-only arithmetic. Common subexpressions of the step are
+shared with ``sympy.cse``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Mapping, Sequence
+
+import sympy as sp
+
+METHODS = ("euler", "tustin")
+
+
+@dataclass(frozen=True)
+class Signal:
+    name: str
+    unit: str
+    doc: str
+
+
+@dataclass(frozen=True)
+class Param:
+    name: str
+    unit: str
+    doc: str
+
+
+@dataclass(frozen=True)
+class StateLaw:
+    signal: Signal
+    derivative: sp.Expr
+    reset: sp.Expr  # initial value, from inputs and parameters (bumpless start)
+    freeze: sp.Basic = sp.false  # keep the value while this holds
+    clamp: tuple[sp.Expr, sp.Expr] | None = None
+    block: str = ""  # states of one linear block are discretised together
+
+
+@dataclass(frozen=True)
+class ContinuousLaw:
+    name: str
+    doc: str
+    inputs: tuple[Signal, ...]
+    params: tuple[Param, ...]
+    intermediates: tuple[tuple[str, sp.Expr], ...]  # named, in order, for printing
+    outputs: tuple[tuple[Signal, sp.Expr], ...]  # first: torque
+    flags: tuple[tuple[Signal, sp.Basic], ...]  # boolean outputs (status bits)
+    states: tuple[StateLaw, ...]
+
+
+@dataclass(frozen=True)
+class DiscreteSystem:
+    """Ordered assignments of one controller step, in SymPy expressions over named symbols.
+
+    ``coefficients`` depend only on parameters; ``step`` assigns, in order, shared
+    intermediates, then the outputs and flags (by their names), then ``<state>_next``.
+    ``reset`` assigns every state from the inputs at enable time.
+    """
+
+    name: str
+    doc: str
+    method: str
+    sample_time_s: float
+    inputs: tuple[Signal, ...]
+    states: tuple[Signal, ...]
+    outputs: tuple[Signal, ...]
+    flags: tuple[Signal, ...]
+    params: tuple[Param, ...]
+    coefficients: tuple[tuple[sp.Symbol, sp.Expr], ...]
+    step: tuple[tuple[sp.Symbol, sp.Basic], ...]
+    reset: tuple[tuple[sp.Symbol, sp.Expr], ...]
+    continuous: ContinuousLaw = field(repr=False)
+
+    def next_symbol(self, state: str) -> sp.Symbol:
+        return sp.Symbol(f"{state}_next", real=True)
+
+    # -- numeric evaluation (used by tests and the derive printout, not by generated code) --
+    def coefficient_values(self, param_values: Mapping[str, float]) -> dict[str, float]:
+        env: dict[sp.Symbol, float] = {sp.Symbol(k, real=True): v for k, v in param_values.items()}
+        out: dict[str, float] = {}
+        for sym, expr in self.coefficients:
+            val = float(expr.subs(env))
+            env[sym] = val
+            out[sym.name] = val
+        return out
+
+    def evaluator(self, param_values: Mapping[str, float]) -> Callable[..., dict[str, float]]:
+        """A float64 function (inputs, state) -> outputs, flags and next states, by name."""
+        return _compile(self.step, {**param_values, **self.coefficient_values(param_values)})
+
+    def reset_evaluator(self, param_values: Mapping[str, float]) -> Callable[..., dict[str, float]]:
+        """A float64 function (inputs) -> initial state, by name."""
+        run = _compile(self.reset, {**param_values, **self.coefficient_values(param_values)})
+        names = [sym.name for sym, _ in self.reset]
+        return lambda inputs: {n: float(v) for n, v in run(inputs, {}).items() if n in names}
+
+
+def _compile(assignments, known: Mapping[str, float]) -> Callable[..., dict[str, float]]:
+    """Ordered assignments as Python functions of the names not in ``known``."""
+    funcs = []
+    for sym, expr in assignments:
+        free = sorted(expr.free_symbols, key=lambda s: s.name)
+        consts = {s: known[s.name] for s in free if s.name in known}
+        args = [s for s in free if s.name not in known]
+        fn = sp.lambdify(args, expr.subs(consts), "math")
+        funcs.append((sym.name, [a.name for a in args], fn))
+
+    def run(inputs: Mapping[str, float], state: Mapping[str, float]) -> dict[str, float]:
+        env = {**inputs, **state}
+        for name, args, fn in funcs:
+            env[name] = fn(*(env[a] for a in args))
+        return env
+
+    return run
+
+
+def _is_param_only(expr: sp.Basic, params: set[sp.Symbol]) -> bool:
+    return bool(expr.free_symbols) and expr.free_symbols <= params
+
+
+class _Hoister:
+    """Replaces parameter-only factors by coefficient symbols c0, c1, ... (deduplicated)."""
+
+    def __init__(self, params: set[sp.Symbol]):
+        self.params = params
+        self.table: dict[sp.Expr, sp.Symbol] = {}
+        self.order: list[tuple[sp.Symbol, sp.Expr]] = []
+
+    def coefficient(self, expr: sp.Expr) -> sp.Expr:
+        expr = sp.nsimplify(expr) if expr.is_Float else sp.factor_terms(sp.together(expr))
+        if expr.is_Symbol or expr.is_Number:
+            return expr
+        if expr.could_extract_minus_sign():
+            return -self.coefficient(-expr)
+        if expr not in self.table:
+            sym = sp.Symbol(f"c{len(self.order)}", real=True)
+            self.table[expr] = sym
+            self.order.append((sym, expr))
+        return self.table[expr]
+
+    def __call__(self, expr: sp.Basic) -> sp.Basic:
+        if isinstance(expr, (sp.Symbol, sp.Number, sp.logic.boolalg.BooleanAtom)):
+            return expr
+        if _is_param_only(expr, self.params):
+            return self.coefficient(expr)
+        if isinstance(expr, sp.Piecewise):
+            return sp.Piecewise(*[(self(e), self(c)) for e, c in expr.args])
+        if expr.is_Add:
+            expanded = sp.expand(expr)
+            if not expanded.is_Add:
+                return self(expanded)
+            groups: dict[sp.Expr, sp.Expr] = {}
+            order: list[sp.Expr] = []
+            for term in expanded.args:
+                coeff, rest = _split_params(term, self.params)
+                if rest not in groups:
+                    groups[rest] = sp.S.Zero
+                    order.append(rest)
+                groups[rest] += coeff
+            return sp.Add(*[self._scaled(groups[r], r) for r in order], evaluate=True)
+        if expr.is_Mul:
+            coeff, rest = _split_params(expr, self.params)
+            if coeff != 1:
+                return self._scaled(coeff, rest)
+            return expr.func(*[self(a) for a in expr.args])
+        if isinstance(expr, sp.Pow) and _is_param_only(expr.base, self.params):
+            return self.coefficient(expr)
+        return expr.func(*[self(a) for a in expr.args])
+
+    def _scaled(self, coeff: sp.Expr, rest: sp.Expr) -> sp.Expr:
+        inner = self(rest) if rest != 1 else sp.S.One
+        if coeff == 0:
+            return sp.S.Zero
+        c = self.coefficient(coeff) if coeff.free_symbols else sp.nsimplify(coeff)
+        return c * inner
+
+
+def _split_params(term: sp.Expr, params: set[sp.Symbol]) -> tuple[sp.Expr, sp.Expr]:
+    """term = coeff * rest with coeff free of signals."""
+    factors = term.args if term.is_Mul else (term,)
+    coeff, rest = [], []
+    for fct in factors:
+        if fct.is_Number or _is_param_only(fct, params):
+            coeff.append(fct)
+        else:
+            rest.append(fct)
+    return sp.Mul(*coeff), sp.Mul(*rest)
+
+
+def _discretise_states(law: ContinuousLaw, Ts: sp.Symbol, method: str) -> dict[str, sp.Expr]:
+    """Unfrozen, unclamped next value of every state."""
+    states = {s.signal.name: sp.Symbol(s.signal.name, real=True) for s in law.states}
+    nxt: dict[str, sp.Expr] = {}
+    blocks: dict[str, list[StateLaw]] = {}
+    for s in law.states:
+        blocks.setdefault(s.block or s.signal.name, []).append(s)
+    for members in blocks.values():
+        syms = [states[s.signal.name] for s in members]
+        linear = all(
+            sp.diff(s.derivative, x).free_symbols.isdisjoint(states.values())
+            for s in members for x in syms
+        ) and all(
+            s.derivative.free_symbols.isdisjoint(set(states.values()) - set(syms)) for s in members
+        ) and not any(s.derivative.has(sp.Piecewise, sp.Abs, sp.sign) for s in members)
+        depends = any(s.derivative.has(*syms) for s in members)
+        if method == "tustin" and linear and depends:
+            new = [sp.Symbol(f"{x.name}__new", real=True) for x in syms]
+            eqs = [
+                n - x - Ts / 2 * (s.derivative + s.derivative.subs(dict(zip(syms, new)),
+                                                                 simultaneous=True))
+                for n, x, s in zip(new, syms, members)
+            ]
+            sol = sp.solve(eqs, new, dict=True)[0]
+            for n, s in zip(new, members):
+                nxt[s.signal.name] = sp.expand(sol[n])
+        else:
+            for s, x in zip(members, syms):
+                nxt[s.signal.name] = x + Ts * s.derivative
+    return nxt
+
+
+def discretise(law: ContinuousLaw, method: str, sample_time_s: float,
+               Ts: sp.Symbol) -> DiscreteSystem:
+    if method not in METHODS:
+        raise ValueError(f"discretisation '{method}': expected one of {', '.join(METHODS)}")
+    params = {sp.Symbol(p.name, real=True) for p in law.params}
+    hoist = _Hoister(params)
+
+    named: list[tuple[sp.Symbol, sp.Basic]] = []
+    for sig, expr in law.outputs:
+        named.append((sp.Symbol(sig.name, real=True), expr))
+    for sig, cond in law.flags:
+        named.append((sp.Symbol(sig.name), cond))
+    raw_next = _discretise_states(law, Ts, method)
+    for s in law.states:
+        x = sp.Symbol(s.signal.name, real=True)
+        value = raw_next[s.signal.name]
+        if s.clamp is not None:
+            value = sp.Min(sp.Max(value, s.clamp[0]), s.clamp[1])
+        if s.freeze is not sp.false:
+            value = sp.Piecewise((x, s.freeze), (value, True))
+        named.append((sp.Symbol(f"{s.signal.name}_next", real=True), value))
+
+    # The intermediates of the law are substituted in, hoisted, then shared again by cse.
+    inter = {sp.Symbol(n, real=True): e for n, e in law.intermediates}
+
+    def expand_all(e: sp.Basic) -> sp.Basic:
+        for _ in range(len(inter) + 1):
+            e2 = e.xreplace(inter)
+            if e2 == e:
+                return e
+            e = e2
+        return e
+
+    hoisted = [(sym, hoist(expand_all(expr))) for sym, expr in named]
+    # State updates refer to outputs (applied torque, saturation flag) by their names, so the
+    # outputs are assigned first and the state updates read them.
+    repl, reduced = sp.cse([e for _, e in hoisted],
+                           symbols=sp.numbered_symbols("w", real=True), order="canonical")
+    step: list[tuple[sp.Symbol, sp.Basic]] = list(repl)
+    step += [(sym, e) for (sym, _), e in zip(hoisted, reduced)]
+
+    reset = [(sp.Symbol(s.signal.name, real=True), hoist(expand_all(s.reset))) for s in law.states]
+    return DiscreteSystem(
+        name=law.name, doc=law.doc, method=method, sample_time_s=sample_time_s,
+        inputs=law.inputs, states=tuple(s.signal for s in law.states),
+        outputs=tuple(sig for sig, _ in law.outputs), flags=tuple(sig for sig, _ in law.flags),
+        params=law.params, coefficients=tuple(hoist.order), step=tuple(step),
+        reset=tuple(reset), continuous=law,
+    )
+
+
+def used_symbols(system: DiscreteSystem) -> set[str]:
+    names: set[str] = set()
+    for _, e in system.step:
+        names |= {s.name for s in e.free_symbols}
+    for _, e in system.reset:
+        names |= {s.name for s in e.free_symbols}
+    return names
+
+
+def check_names(system: DiscreteSystem, reserved: Sequence[str] = ()) -> None:
+    """Every assigned name is unique (C code and tests rely on it)."""
+    seen: set[str] = set(reserved)
+    for sym, _ in list(system.coefficients) + list(system.step):
+        if sym.name in seen:
+            raise ValueError(f"{system.name}: name '{sym.name}' assigned twice")
+        seen.add(sym.name)

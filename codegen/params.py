@@ -1,0 +1,328 @@
+"""Parameter file: schema, loading, overrides and validation.
+
+The parameter file is TOML. Every entry is an inline table ``{value = ..., source = "..."}``;
+the unit is part of the key name. :data:`SCHEMA` is the single list of keys the tool accepts,
+with the type and range of each. :func:`load_params` returns a :class:`Params` whose values have
+all been checked, or raises :class:`ConfigError` naming the file, the key, the value and what was
+expected.
+
+This module touches nothing but the file it is asked to read.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+DEFAULT_PARAMS_NAME = "default_params.toml"
+
+
+class ConfigError(Exception):
+    """A parameter file or override is not acceptable. The message is meant for the user."""
+
+
+@dataclass(frozen=True)
+class Spec:
+    """What one key accepts. ``kind`` is 'float', 'int' or 'choice'."""
+
+    kind: str
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False  # True: value must be > lo (not >=)
+    choices: tuple[str, ...] = ()
+
+    def describe(self) -> str:
+        if self.kind == "choice":
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        what = "a finite number" if self.kind == "float" else "an integer"
+        lo = "" if self.lo is None else (f"> {self.lo:g}" if self.lo_open else f">= {self.lo:g}")
+        hi = "" if self.hi is None else f"<= {self.hi:g}"
+        rng = " and ".join(x for x in (lo, hi) if x)
+        return f"{what} {rng}".strip()
+
+
+def _pos(hi: float | None = None) -> Spec:
+    return Spec("float", 0.0, hi, lo_open=True)
+
+
+def _nonneg(hi: float | None = None) -> Spec:
+    return Spec("float", 0.0, hi)
+
+
+def _int(lo: int, hi: int) -> Spec:
+    return Spec("int", lo, hi)
+
+
+SCHEMA: dict[str, dict[str, Spec]] = {
+    "motor": {
+        "rotor_inertia_kg_m2": _pos(10.0),
+        "damping_nm_s_per_rad": _nonneg(100.0),
+        "resistance_ohm": _pos(1e3),
+        "pole_pairs": _int(1, 64),
+        "pole_arc_coefficient": _pos(100.0),
+        "flux_mwb": _pos(1e4),
+        "turns": _int(1, 100000),
+    },
+    "screw": {
+        "lead_mm": _pos(100.0),
+        "diameter_mm": _pos(200.0),
+        "length_mm": _pos(1e4),
+        "density_kg_m3": _pos(3e4),
+        "damping_nm_s_per_rad": _nonneg(100.0),
+    },
+    "slide": {
+        "mass_kg": _pos(1e4),
+        "damping_n_s_per_m": _nonneg(1e6),
+    },
+    "friction": {
+        "coefficient": _nonneg(2.0),
+        "slope_deg": Spec("float", 0.0, 90.0),
+        "k_prime": _nonneg(10.0),
+        "gravity_m_s2": _nonneg(100.0),
+        "smoothing_velocity_m_s": _pos(1.0),
+    },
+    "contact": {
+        "stiffness_n_per_m": _pos(1e10),
+        "damping_n_s_per_m": _nonneg(1e7),
+    },
+    "drive": {
+        "torque_limit_nm": _pos(1e4),
+        "current_loop_tau_s": _nonneg(1.0),
+        "torque_ripple_nm": _nonneg(1e3),
+        "ripple_periods_per_rev": _int(0, 1000),
+    },
+    "sensors": {
+        "encoder_counts_per_rev": _int(4, 2**31 - 1),
+        "velocity_filter_tau_s": _nonneg(1.0),
+        "load_cell_noise_n": _nonneg(1e4),
+        "noise_seed": _int(0, 2**32 - 1),
+    },
+    "controller": {
+        "sample_time_s": Spec("float", 1e-6, 1.0),
+        "discretisation": Spec("choice", choices=("euler", "tustin")),
+        "prefilter_bandwidth_rad_s": _pos(1e5),
+    },
+    "pid": {
+        "kp_nm_per_rad": _nonneg(1e9),
+        "ki_nm_per_rad_s": _nonneg(1e12),
+        "kd_nm_s_per_rad": _nonneg(1e6),
+    },
+    "smc": {
+        "lambda_rad_s": _pos(1e5),
+        "switching_gain_nm": _nonneg(1e4),
+    },
+    "asmc_dob": {
+        "lambda_rad_s": _pos(1e5),
+        "observer_gain_rad_s": _pos(1e6),
+        "adapt_rate": _pos(1e6),
+        "adapt_eps_rad_s": _pos(1e6),
+        "adapt_eta_nm": _pos(1e4),
+        "gain_initial_nm": _pos(1e4),
+        "gain_max_nm": _pos(1e4),
+    },
+    "reference": {
+        "force_step_n": _nonneg(1e6),
+        "step_time_s": _nonneg(1e3),
+        "duration_s": _pos(1e3),
+        "settle_window_s": _nonneg(1e3),
+    },
+    "disturbance": {
+        "waviness_amplitude_um": _nonneg(1e4),
+        "waviness_wavelength_mm": _pos(1e5),
+        "feed_speed_m_s": _nonneg(100.0),
+        "ripple_scale": _nonneg(1e3),
+        "load_pulse_nm": Spec("float", -1e4, 1e4),
+        "load_pulse_start_s": _nonneg(1e3),
+        "load_pulse_length_s": _nonneg(1e3),
+    },
+    "mismatch": {
+        "inertia_scale": _pos(100.0),
+        "damping_scale": _nonneg(100.0),
+        "stiffness_scale": _pos(100.0),
+        "friction_scale": _nonneg(100.0),
+    },
+}
+
+
+@dataclass(frozen=True)
+class Params:
+    """Validated parameter values. ``values[section][key]`` is a float, int or str."""
+
+    values: Mapping[str, Mapping[str, Any]]
+    sources: Mapping[str, Mapping[str, str]]
+    origin: str
+
+    def __getitem__(self, dotted: str) -> Any:
+        section, key = dotted.split(".", 1)
+        return self.values[section][key]
+
+    def section(self, name: str) -> Mapping[str, Any]:
+        return self.values[name]
+
+    def replace(self, changes: Mapping[str, Any]) -> "Params":
+        """A copy with some values changed (dotted keys), validated again."""
+        values = {s: dict(v) for s, v in self.values.items()}
+        sources = {s: dict(v) for s, v in self.sources.items()}
+        for dotted, value in changes.items():
+            section, key = _split_key(dotted, self.origin)
+            _check_known(section, key, self.origin)
+            values[section][key] = _check_value(self.origin, dotted, SCHEMA[section][key], value)
+            sources[section][key] = "derived"
+        _check_cross(self.origin, values)
+        return Params(values, sources, self.origin)
+
+    def canonical_json(self) -> str:
+        """The values as sorted JSON: the same parameters always give the same bytes."""
+        return json.dumps(self.values, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+    def sha256(self) -> str:
+        return hashlib.sha256(self.canonical_json().encode()).hexdigest()
+
+
+def _split_key(dotted: str, origin: str) -> tuple[str, str]:
+    parts = dotted.split(".")
+    if len(parts) != 2 or not all(parts):
+        raise ConfigError(f"{origin}: key '{dotted}': expected 'section.key', e.g. 'motor.turns'")
+    return parts[0], parts[1]
+
+
+def _check_known(section: str, key: str, origin: str) -> None:
+    if section not in SCHEMA:
+        raise ConfigError(
+            f"{origin}: unknown section '{section}': expected one of {', '.join(SCHEMA)}"
+        )
+    if key not in SCHEMA[section]:
+        raise ConfigError(
+            f"{origin}: unknown key '{section}.{key}': expected one of "
+            + ", ".join(SCHEMA[section])
+        )
+
+
+def _check_value(origin: str, dotted: str, spec: Spec, value: Any) -> Any:
+    def bad() -> ConfigError:
+        return ConfigError(f"{origin}: key '{dotted}' = {value!r}: expected {spec.describe()}")
+
+    if spec.kind == "choice":
+        if not isinstance(value, str) or value not in spec.choices:
+            raise bad()
+        return value
+    if isinstance(value, bool):
+        raise bad()
+    if spec.kind == "int":
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        if not isinstance(value, int):
+            raise bad()
+    else:
+        if not isinstance(value, (int, float)):
+            raise bad()
+        value = float(value)
+        if not math.isfinite(value):
+            raise bad()
+    if spec.lo is not None and (value <= spec.lo if spec.lo_open else value < spec.lo):
+        raise bad()
+    if spec.hi is not None and value > spec.hi:
+        raise bad()
+    return value
+
+
+def _check_cross(origin: str, values: Mapping[str, Mapping[str, Any]]) -> None:
+    """Rules that tie two keys together."""
+    a = values["asmc_dob"]
+    if not a["adapt_eta_nm"] <= a["gain_initial_nm"] <= a["gain_max_nm"]:
+        raise ConfigError(
+            f"{origin}: key 'asmc_dob.gain_initial_nm' = {a['gain_initial_nm']!r}: expected a "
+            f"value from asmc_dob.adapt_eta_nm ({a['adapt_eta_nm']:g}) to asmc_dob.gain_max_nm "
+            f"({a['gain_max_nm']:g})"
+        )
+    r = values["reference"]
+    if r["step_time_s"] + r["settle_window_s"] >= r["duration_s"]:
+        raise ConfigError(
+            f"{origin}: key 'reference.duration_s' = {r['duration_s']!r}: expected more than "
+            f"step_time_s + settle_window_s = {r['step_time_s'] + r['settle_window_s']:g} s"
+        )
+    ts = values["controller"]["sample_time_s"]
+    if r["duration_s"] / ts > 5e6:
+        raise ConfigError(
+            f"{origin}: key 'reference.duration_s' = {r['duration_s']!r}: expected at most "
+            f"5e6 controller samples ({5e6 * ts:g} s at sample_time_s = {ts:g})"
+        )
+
+
+def _parse_override(item: str) -> tuple[str, Any]:
+    if "=" not in item:
+        raise ConfigError(f"--set '{item}': expected section.key=value")
+    dotted, text = item.split("=", 1)
+    dotted = dotted.strip()
+    text = text.strip()
+    try:
+        value = tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = text  # a bare word such as euler is taken as a string
+    return dotted, value
+
+
+def default_params_path() -> Path:
+    return Path(str(resources.files("codegen").joinpath(DEFAULT_PARAMS_NAME)))
+
+
+def load_params(path: str | Path | None = None, overrides: Iterable[str] = ()) -> Params:
+    """Read, override and validate a parameter file (the packaged default when path is None)."""
+    path = default_params_path() if path is None else Path(path)
+    origin = str(path)
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{origin}: file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{origin}: cannot read: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{origin}: not valid TOML: {exc}") from None
+
+    values: dict[str, dict[str, Any]] = {}
+    sources: dict[str, dict[str, str]] = {}
+    for section, table in raw.items():
+        if section not in SCHEMA:
+            _check_known(section, "", origin)
+        if not isinstance(table, dict):
+            raise ConfigError(f"{origin}: '{section}' must be a table [{section}]")
+        for key, entry in table.items():
+            _check_known(section, key, origin)
+            dotted = f"{section}.{key}"
+            if not isinstance(entry, dict) or set(entry) != {"value", "source"}:
+                raise ConfigError(
+                    f"{origin}: key '{dotted}' = {entry!r}: expected an inline table "
+                    "{value = ..., source = \"Table 1\" or \"assumed: reason\"}"
+                )
+            if not isinstance(entry["source"], str) or not entry["source"].strip():
+                raise ConfigError(
+                    f"{origin}: key '{dotted}.source' = {entry['source']!r}: expected a "
+                    "non-empty string"
+                )
+            values.setdefault(section, {})[key] = entry["value"]
+            sources.setdefault(section, {})[key] = entry["source"]
+
+    for item in overrides:
+        dotted, value = _parse_override(item)
+        section, key = _split_key(dotted, f"--set {item}")
+        _check_known(section, key, f"--set {item}")
+        values.setdefault(section, {})[key] = value
+        sources.setdefault(section, {})[key] = f"--set {item}"
+
+    checked: dict[str, dict[str, Any]] = {}
+    for section, specs in SCHEMA.items():
+        checked[section] = {}
+        for key, spec in specs.items():
+            dotted = f"{section}.{key}"
+            if key not in values.get(section, {}):
+                raise ConfigError(f"{origin}: missing key '{dotted}': expected {spec.describe()}")
+            where = sources[section][key]
+            where = where if where.startswith("--set") else origin
+            checked[section][key] = _check_value(where, dotted, spec, values[section][key])
+    _check_cross(origin, checked)
+    return Params(checked, sources, origin)

@@ -1,0 +1,1 @@
+"""Simulation side of asmcgen: hand-written reference controllers, plant, sensors, metrics."""

@@ -1,0 +1,76 @@
+"""Closed loop: plant + sensors + one controller, sampled at the controller period.
+
+Per sample k (time t = k*Ts): the sensors read the plant, the controller computes the torque
+from those readings (outputs from the present state), and the plant is integrated over one
+period with that torque held (RK4 on sub-steps). The controller is reset (bumpless) from the
+first readings before the first step.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable, Protocol
+
+import numpy as np
+
+from codegen.params import Params
+from firmware_sim.physics import axis_constants
+from firmware_sim.plant import Plant
+from firmware_sim.reference import make_controller
+from firmware_sim.scenarios import build_scenario
+from firmware_sim.sensors import Sensors
+from firmware_sim.trace import Trace
+
+IMPLEMENTATIONS = ("python",)
+
+
+class Controller(Protocol):
+    def reset(self, theta: float, omega: float, force_ref: float, force: float) -> None: ...
+    def step(self, theta: float, omega: float, force_ref: float, force: float): ...
+
+
+def simulate(params: Params, scenario: str, controller: str, impl: str = "python",
+             substeps: int = 10,
+             make: Callable[[str, Params], Controller] | None = None) -> Trace:
+    """Run one controller through one scenario. ``make`` builds the controller under test
+    (default: the Python reference for ``impl='python'``)."""
+    sc = build_scenario(scenario, params)
+    if make is None:
+        if impl != "python":
+            raise ValueError(f"implementation '{impl}': expected one of {', '.join(IMPLEMENTATIONS)}")
+        make = lambda name, p: make_controller(name, p, axis_constants(p))  # noqa: E731
+    ctrl = make(controller, params)
+    ts = params["controller.sample_time_s"]
+    n = int(round(sc.duration_s / ts)) + 1
+    plant = Plant(sc.plant, sc.disturbances, substeps=substeps)
+    sensors = Sensors.from_params(params)
+    sensors.reset(plant.state.theta)
+
+    cols = {k: np.empty(n) for k in ("t", "force_ref", "force", "force_meas", "theta",
+                                      "theta_d", "torque", "s", "k", "td_hat")}
+    t_, fr_, f_, fm_, th_, thd_, u_, s_, k_, td_ = cols.values()
+    for i in range(n):
+        t = i * ts
+        st = plant.state
+        force = plant.contact_force(t, st.theta, st.omega)
+        th_m, om_m, f_m = sensors.measure(st.theta, force)
+        f_ref = sc.force_ref(t)
+        if i == 0:
+            ctrl.reset(th_m, om_m, f_ref, f_m)
+        out = ctrl.step(th_m, om_m, f_ref, f_m)
+        t_[i], fr_[i], f_[i], fm_[i], th_[i] = t, f_ref, force, f_m, st.theta
+        thd_[i], u_[i], s_[i], k_[i], td_[i] = out.theta_d, out.torque, out.s, out.k, out.td_hat
+        plant.advance(out.torque, ts)
+    cols["force_d"] = axis_constants(params).force_per_rad_n * cols["theta_d"]
+    if not np.all(np.isfinite(cols["force"])):
+        raise RuntimeError(f"{controller} on {scenario}: the simulation diverged")
+    return Trace(controller=controller, scenario=scenario, sample_time_s=ts,
+                 step_time_s=sc.step_time_s, settle_start_s=sc.settle_start_s,
+                 force_step_n=sc.force_step_n, **cols)
+
+
+def simulate_all(params: Params, scenario: str, controllers=("pid", "smc", "asmc_dob"),
+                 impl: str = "python") -> list[Trace]:
+    return [simulate(params, scenario, c, impl) for c in controllers]
+
+
+__all__ = ["simulate", "simulate_all", "IMPLEMENTATIONS"]

@@ -1,0 +1,235 @@
+"""Hand-written float64 reference of the discrete controllers (PID, SMC, ASMC-DOB).
+
+Written from the paper's equations (21)-(35) as corrected in paper-notes.md, not generated from
+the SymPy objects: a test holds ``codegen.derive_control`` against this file, and the generated
+C is held against it in turn. Plain Python floats: one step is a few dozen flops.
+
+Order in one step (the same in every implementation):
+1. outputs from the present state and inputs: prefilter output theta_d, errors, sliding
+   variable s, observer estimate, raw torque, saturation to +-torque_limit;
+2. then the next state: prefilter, integral of e (frozen while saturated), observer fed the
+   applied (saturated) torque, adaptive gain (frozen while saturated, kept in [eta, k_max]).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+
+from codegen.params import Params
+from firmware_sim.physics import AxisConstants, axis_constants
+
+CONTROLLERS = ("pid", "smc", "asmc_dob")
+
+
+@dataclass(frozen=True)
+class Output:
+    torque: float  # N*m, saturated command
+    theta_d: float  # rad
+    error: float  # rad
+    s: float  # rad/s (NaN for PID)
+    k: float  # N*m (NaN for PID; the fixed gain for SMC)
+    td_hat: float  # N*m (NaN unless ASMC-DOB)
+    saturated: bool
+
+
+def _sign(x: float) -> float:
+    return 0.0 if x == 0.0 else math.copysign(1.0, x)
+
+
+class Prefilter:
+    """Triple pole at -wn from theta_ref to theta_d; state (theta_d, theta_d', theta_d'')."""
+
+    def __init__(self, wn: float, ts: float, method: str):
+        ac = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-wn**3, -3 * wn**2, -3 * wn]])
+        bc = np.array([0.0, 0.0, wn**3])
+        eye = np.eye(3)
+        if method == "euler":
+            ad, bd = eye + ts * ac, ts * bc
+        elif method == "tustin":  # trapezoid on the state, input held over the sample
+            m = np.linalg.inv(eye - 0.5 * ts * ac)
+            ad, bd = m @ (eye + 0.5 * ts * ac), ts * (m @ bc)
+        else:
+            raise ValueError(f"discretisation '{method}': expected euler or tustin")
+        self.ad = tuple(tuple(float(v) for v in row) for row in ad)
+        self.bd = tuple(float(v) for v in bd)
+
+    def advance(self, x: tuple[float, float, float], u: float) -> tuple[float, float, float]:
+        a, b = self.ad, self.bd
+        return (a[0][0] * x[0] + a[0][1] * x[1] + a[0][2] * x[2] + b[0] * u,
+                a[1][0] * x[0] + a[1][1] * x[1] + a[1][2] * x[2] + b[1] * u,
+                a[2][0] * x[0] + a[2][1] * x[1] + a[2][2] * x[2] + b[2] * u)
+
+
+class _Base:
+    name = ""
+    STATE: tuple[str, ...] = ()
+
+    def __init__(self, ax: AxisConstants, params: Params):
+        c = params.section("controller")
+        self.ts = c["sample_time_s"]
+        self.method = c["discretisation"]
+        self.tmax = ax.torque_limit_nm
+        self.A = ax.inertia_kg_m2
+        self.B = ax.damping_nm_s_per_rad
+        self.r = ax.lead_over_2pi_m_per_rad
+        self.force_per_rad = ax.force_per_rad_n
+        self.prefilter = Prefilter(c["prefilter_bandwidth_rad_s"], self.ts, self.method)
+        self.pf = (0.0, 0.0, 0.0)
+
+    # State as a mapping with the names the SymPy system uses.
+    def get_state(self) -> dict[str, float]:
+        return dict(zip(self.STATE, self._state_tuple()))
+
+    def set_state(self, state: Mapping[str, float]) -> None:
+        self._set_state_tuple(tuple(float(state[n]) for n in self.STATE))
+
+    def _state_tuple(self) -> tuple[float, ...]:
+        raise NotImplementedError
+
+    def _set_state_tuple(self, values: tuple[float, ...]) -> None:
+        raise NotImplementedError
+
+    def _reset_prefilter(self, theta: float, omega: float) -> None:
+        self.pf = (theta, omega, 0.0)  # theta_d starts where the axis is: no bump
+
+    def _saturate(self, u: float) -> tuple[float, bool]:
+        if u > self.tmax:
+            return self.tmax, True
+        if u < -self.tmax:
+            return -self.tmax, True
+        return u, False
+
+
+class PID(_Base):
+    name = "pid"
+    STATE = ("pf_pos", "pf_vel", "pf_acc", "xi")
+
+    def __init__(self, ax: AxisConstants, params: Params):
+        super().__init__(ax, params)
+        self.kp = params["pid.kp_nm_per_rad"]
+        self.ki = params["pid.ki_nm_per_rad_s"]
+        self.kd = params["pid.kd_nm_s_per_rad"]
+        self.xi = 0.0  # N*m: the integral term Ki*int(e) itself, so a reset can preload it
+
+    def _state_tuple(self):
+        return (*self.pf, self.xi)
+
+    def _set_state_tuple(self, v):
+        self.pf, self.xi = v[:3], v[3]
+
+    def reset(self, theta: float, omega: float, force_ref: float, force: float) -> None:
+        self._reset_prefilter(theta, omega)
+        self.xi = self.r * force  # hold the present contact load: bumpless
+
+    def step(self, theta: float, omega: float, force_ref: float, force: float) -> Output:
+        pos, vel, _ = self.pf
+        e = pos - theta
+        e_dot = vel - omega
+        u, sat = self._saturate(self.kp * e + self.xi + self.kd * e_dot)
+        self.pf = self.prefilter.advance(self.pf, force_ref / self.force_per_rad)
+        if not sat:
+            self.xi += self.ts * self.ki * e
+        nan = math.nan
+        return Output(u, pos, e, nan, nan, nan, sat)
+
+
+class SMC(_Base):
+    name = "smc"
+    STATE = ("pf_pos", "pf_vel", "pf_acc", "ie")
+
+    def __init__(self, ax: AxisConstants, params: Params, lam: float | None = None):
+        super().__init__(ax, params)
+        self.lam = params["smc.lambda_rad_s"] if lam is None else lam
+        self.k_sw = params["smc.switching_gain_nm"]
+        self.ie = 0.0  # rad*s, integral of e
+
+    def _state_tuple(self):
+        return (*self.pf, self.ie)
+
+    def _set_state_tuple(self, v):
+        self.pf, self.ie = v[:3], v[3]
+
+    def reset(self, theta: float, omega: float, force_ref: float, force: float) -> None:
+        self._reset_prefilter(theta, omega)
+        self.ie = 0.0  # with e = e' = 0 at reset this makes s = 0
+
+    def _surface(self, theta: float, omega: float) -> tuple[float, float, float, float]:
+        """e, e', s (22) and u_eq (24)."""
+        pos, vel, acc = self.pf
+        lam = self.lam
+        e = pos - theta
+        e_dot = vel - omega
+        s = e_dot + 2.0 * lam * e + lam * lam * self.ie
+        u_eq = self.A * (acc + 2.0 * lam * e_dot + lam * lam * e) + self.B * omega
+        return e, e_dot, s, u_eq
+
+    def step(self, theta: float, omega: float, force_ref: float, force: float) -> Output:
+        pos = self.pf[0]
+        e, _, s, u_eq = self._surface(theta, omega)
+        u, sat = self._saturate(u_eq + self.k_sw * _sign(s))  # (26)
+        self.pf = self.prefilter.advance(self.pf, force_ref / self.force_per_rad)
+        if not sat:
+            self.ie += self.ts * e
+        return Output(u, pos, e, s, self.k_sw, math.nan, sat)
+
+
+class ASMCDOB(SMC):
+    name = "asmc_dob"
+    STATE = ("pf_pos", "pf_vel", "pf_acc", "ie", "z", "k")
+
+    def __init__(self, ax: AxisConstants, params: Params):
+        a = params.section("asmc_dob")
+        super().__init__(ax, params, lam=a["lambda_rad_s"])
+        self.L = a["observer_gain_rad_s"]
+        self.a = a["adapt_rate"]
+        self.eps = a["adapt_eps_rad_s"]
+        self.eta = a["adapt_eta_nm"]
+        self.k0 = a["gain_initial_nm"]
+        self.kmax = a["gain_max_nm"]
+        self.z = 0.0
+        self.k = self.k0
+
+    def _state_tuple(self):
+        return (*self.pf, self.ie, self.z, self.k)
+
+    def _set_state_tuple(self, v):
+        self.pf, self.ie, self.z, self.k = v[:3], v[3], v[4], v[5]
+
+    def reset(self, theta: float, omega: float, force_ref: float, force: float) -> None:
+        super().reset(theta, omega, force_ref, force)
+        self.z = self.L * self.A * omega + self.r * force  # Td_hat starts at the present load
+        self.k = self.k0
+
+    def step(self, theta: float, omega: float, force_ref: float, force: float) -> Output:
+        pos = self.pf[0]
+        e, _, s, u_eq = self._surface(theta, omega)
+        L, A, B, ts = self.L, self.A, self.B, self.ts
+        td_hat = self.z - L * A * omega  # (30)
+        k = self.k
+        u, sat = self._saturate(u_eq + td_hat + k * _sign(s))  # (33)
+
+        self.pf = self.prefilter.advance(self.pf, force_ref / self.force_per_rad)
+        # Observer (30): z' = -L Td_hat + L (u - B w) = -L z + g, fed the applied torque.
+        g = L * L * A * omega + L * (u - B * omega)
+        if self.method == "tustin":
+            self.z = ((1.0 - 0.5 * L * ts) * self.z + ts * g) / (1.0 + 0.5 * L * ts)
+        else:
+            self.z = self.z + ts * (g - L * self.z)
+        if not sat:
+            self.ie += ts * e
+            abs_s = abs(s)
+            k_dot = self.a * abs_s * _sign(abs_s - self.eps) if k > self.eta else self.eta  # (35)
+            self.k = min(max(k + ts * k_dot, self.eta), self.kmax)
+        return Output(u, pos, e, s, k, td_hat, sat)
+
+
+def make_controller(name: str, params: Params, ax: AxisConstants | None = None) -> _Base:
+    """A reference controller whose nominal model is the parameter file's axis."""
+    ax = axis_constants(params) if ax is None else ax
+    classes = {"pid": PID, "smc": SMC, "asmc_dob": ASMCDOB}
+    if name not in classes:
+        raise ValueError(f"controller '{name}': expected one of {', '.join(CONTROLLERS)}")
+    return classes[name](ax, params)
