@@ -97,6 +97,19 @@ def format_table(scenario: str, summary: str, metrics: dict[str, dict[str, float
     return "\n".join(lines)
 
 
+def _c_controllers(params: Params, numeric: str, controllers: Sequence[str]):
+    """Generate the drop for these parameters into the build cache, build it, and return a
+    factory of C controllers for the closed loop."""
+    from codegen.generate import drop_context, inputs_sha256, render_drop, write_drop
+    from firmware_sim.cbuild import DEFAULT_CACHE, CController, build
+
+    drop = DEFAULT_CACHE / "drops" / inputs_sha256(params, numeric, controllers)[:16]
+    if not (drop / "manifest.json").exists():
+        write_drop(render_drop(drop_context(params, numeric, controllers)), drop)
+    mod = build(drop)
+    return lambda name, _params: CController(mod, name)
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     from firmware_sim.scenarios import SCENARIOS
 
@@ -111,8 +124,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from firmware_sim.closed_loop import simulate
     from firmware_sim.metrics import metrics_for_json, trace_metrics
 
-    traces = [simulate(params, args.scenario, c, impl=args.impl)
-              for c in _controllers(args.controller)]
+    make = None
+    if args.impl == "c":
+        make = _c_controllers(params, args.numeric, _controllers(args.controller))
+    traces = [simulate(params, args.scenario, c, make=make) for c in _controllers(args.controller)]
     metrics = {tr.controller: trace_metrics(tr) for tr in traces}
     table = format_table(args.scenario, SCENARIOS[args.scenario], metrics,
                          paper=args.scenario == "paper-step")
@@ -124,7 +139,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if json_path is not None:
         doc = {
             "scenario": args.scenario,
-            "impl": args.impl,
+            "impl": args.impl if args.impl == "python" else f"c-{args.numeric}",
             "parameters_sha256": params.sha256(),
             "controllers": {n: metrics_for_json(m) for n, m in metrics.items()},
         }
@@ -139,6 +154,25 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
         paths = write_plots(traces, plot_dir)
         print(f"plots:   {', '.join(str(p) for p in paths)}")
+    return 0
+
+
+# -- generate -------------------------------------------------------------------------------
+def cmd_generate(args: argparse.Namespace) -> int:
+    import time
+
+    from codegen.generate import GenerateError, generate
+
+    params = _load(args)
+    out = Path(args.out) if args.out else Path("generated") / args.numeric
+    t0 = time.perf_counter()
+    try:
+        files = generate(params, args.numeric, _controllers(args.controller), out)
+    except GenerateError as exc:
+        raise UserError(str(exc)) from None
+    size = sum(len(t.encode()) for t in files.values())
+    print(f"{out}: {len(files)} files, {size} bytes ({args.numeric}, "
+          f"{', '.join(_controllers(args.controller))}) in {time.perf_counter() - t0:.1f} s")
     return 0
 
 
@@ -162,14 +196,26 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scenario", default="paper-step", help="scenario name (see --list)")
     s.add_argument("--list", action="store_true", help="list the scenarios and exit")
     s.add_argument("--controller", choices=CONTROLLER_CHOICES, default="all")
-    s.add_argument("--impl", choices=("python",), default="python",
-                   help="controller implementation in the loop")
+    s.add_argument("--impl", choices=("python", "c"), default="python",
+                   help="controller in the loop: the Python reference, or the generated C "
+                        "built with cffi (software in the loop)")
+    s.add_argument("--numeric", choices=("float32", "float64"), default="float32",
+                   help="numeric type of the generated C for --impl c (default: float32)")
     s.add_argument("--out", default="results", metavar="DIR",
                    help="folder for the JSON metrics, the report and the plots (default: "
                         "results); '' writes nothing unless --json/--plot say so")
     s.add_argument("--json", metavar="FILE", help="write the metrics here")
     s.add_argument("--plot", metavar="DIR", help="write the PNG plots here")
     s.set_defaults(func=cmd_simulate)
+
+    g = sub.add_parser("generate", help="generate the C source drop")
+    _add_config_args(g)
+    g.add_argument("--numeric", choices=("float32", "float64"), default="float32")
+    g.add_argument("--controller", choices=CONTROLLER_CHOICES, default="all")
+    g.add_argument("--out", metavar="DIR",
+                   help="output folder (default: generated/<numeric>); an existing folder is "
+                        "replaced only if it holds an asmcgen drop")
+    g.set_defaults(func=cmd_generate)
 
     d = sub.add_parser("derive", help="print the continuous and discrete equations")
     _add_config_args(d)

@@ -182,7 +182,24 @@ class _Hoister:
                     groups[rest] = sp.S.Zero
                     order.append(rest)
                 groups[rest] += coeff
-            return sp.Add(*[self._scaled(groups[r], r) for r in order], evaluate=True)
+            # Terms that share a coefficient are summed before the multiply:
+            # c*(pf_pos - theta) rather than c*pf_pos - c*theta (one multiply fewer, and the
+            # rounding error scales with the difference, not with the operands).
+            buckets: dict[sp.Expr, sp.Expr] = {}
+            for r in order:
+                coeff = groups[r]
+                if coeff == 0:
+                    continue
+                inner = self(r) if r != 1 else sp.S.One
+                if coeff.free_symbols:
+                    c = self.coefficient(coeff)
+                    sign = sp.S.One
+                    if c.could_extract_minus_sign():
+                        c, sign = -c, sp.S.NegativeOne
+                else:
+                    c, sign = sp.S.One, sp.nsimplify(coeff)
+                buckets[c] = buckets.get(c, sp.S.Zero) + sign * inner
+            return sp.Add(*[c * part for c, part in buckets.items()])
         if expr.is_Mul:
             coeff, rest = _split_params(expr, self.params)
             if coeff != 1:

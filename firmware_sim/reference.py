@@ -23,6 +23,12 @@ from firmware_sim.physics import AxisConstants, axis_constants
 
 CONTROLLERS = ("pid", "smc", "asmc_dob")
 
+# Status bits, the same in the generated C (asmcgen_status.h).
+STATUS_SATURATED = 1 << 0  # the torque command was clipped to +-torque_limit this step
+STATUS_INPUT_FAULT = 1 << 1  # an input was NaN or infinite: torque 0, state held
+STATUS_NOT_READY = 1 << 2  # step before a successful reset: torque 0
+STATUS_NUMERIC_FAULT = 1 << 3  # the step produced a non-finite value: torque 0, state held
+
 
 @dataclass(frozen=True)
 class Output:
@@ -33,6 +39,16 @@ class Output:
     k: float  # N*m (NaN for PID; the fixed gain for SMC)
     td_hat: float  # N*m (NaN unless ASMC-DOB)
     saturated: bool
+    status: int = 0
+
+
+def _fault(status: int) -> Output:
+    """What every controller outputs on a fault: zero torque, zero diagnostics."""
+    return Output(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False, status)
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
 
 
 def _sign(x: float) -> float:
@@ -78,6 +94,28 @@ class _Base:
         self.force_per_rad = ax.force_per_rad_n
         self.prefilter = Prefilter(c["prefilter_bandwidth_rad_s"], self.ts, self.method)
         self.pf = (0.0, 0.0, 0.0)
+        self.ready = False  # init state: step outputs STATUS_NOT_READY until a reset
+
+    def reset(self, theta: float, omega: float, force_ref: float, force: float) -> None:
+        """Bumpless start from the present measurements. Non-finite inputs leave the
+        controller not ready."""
+        self.ready = _finite(theta, omega, force_ref, force)
+        if self.ready:
+            self._reset(theta, omega, force_ref, force)
+
+    def step(self, theta: float, omega: float, force_ref: float, force: float) -> Output:
+        """One sample: guards, then the control law of the subclass."""
+        if not self.ready:
+            return _fault(STATUS_NOT_READY)
+        if not _finite(theta, omega, force_ref, force):
+            return _fault(STATUS_INPUT_FAULT)
+        saved = self._state_tuple()
+        out = self._step(theta, omega, force_ref, force)
+        if not (_finite(out.torque, out.theta_d, out.error) and _finite(*self._state_tuple())
+                and all(math.isnan(v) or math.isfinite(v) for v in (out.s, out.k, out.td_hat))):
+            self._set_state_tuple(saved)
+            return _fault(STATUS_NUMERIC_FAULT)
+        return out
 
     # State as a mapping with the names the SymPy system uses.
     def get_state(self) -> dict[str, float]:
@@ -85,6 +123,7 @@ class _Base:
 
     def set_state(self, state: Mapping[str, float]) -> None:
         self._set_state_tuple(tuple(float(state[n]) for n in self.STATE))
+        self.ready = True
 
     def _state_tuple(self) -> tuple[float, ...]:
         raise NotImplementedError
@@ -120,11 +159,11 @@ class PID(_Base):
     def _set_state_tuple(self, v):
         self.pf, self.xi = v[:3], v[3]
 
-    def reset(self, theta: float, omega: float, force_ref: float, force: float) -> None:
+    def _reset(self, theta: float, omega: float, force_ref: float, force: float) -> None:
         self._reset_prefilter(theta, omega)
         self.xi = self.r * force  # hold the present contact load: bumpless
 
-    def step(self, theta: float, omega: float, force_ref: float, force: float) -> Output:
+    def _step(self, theta: float, omega: float, force_ref: float, force: float) -> Output:
         pos, vel, _ = self.pf
         e = pos - theta
         e_dot = vel - omega
@@ -133,7 +172,7 @@ class PID(_Base):
         if not sat:
             self.xi += self.ts * self.ki * e
         nan = math.nan
-        return Output(u, pos, e, nan, nan, nan, sat)
+        return Output(u, pos, e, nan, nan, nan, sat, STATUS_SATURATED if sat else 0)
 
 
 class SMC(_Base):
@@ -152,7 +191,7 @@ class SMC(_Base):
     def _set_state_tuple(self, v):
         self.pf, self.ie = v[:3], v[3]
 
-    def reset(self, theta: float, omega: float, force_ref: float, force: float) -> None:
+    def _reset(self, theta: float, omega: float, force_ref: float, force: float) -> None:
         self._reset_prefilter(theta, omega)
         self.ie = 0.0  # with e = e' = 0 at reset this makes s = 0
 
@@ -166,14 +205,14 @@ class SMC(_Base):
         u_eq = self.A * (acc + 2.0 * lam * e_dot + lam * lam * e) + self.B * omega
         return e, e_dot, s, u_eq
 
-    def step(self, theta: float, omega: float, force_ref: float, force: float) -> Output:
+    def _step(self, theta: float, omega: float, force_ref: float, force: float) -> Output:
         pos = self.pf[0]
         e, _, s, u_eq = self._surface(theta, omega)
         u, sat = self._saturate(u_eq + self.k_sw * _sign(s))  # (26)
         self.pf = self.prefilter.advance(self.pf, force_ref / self.force_per_rad)
         if not sat:
             self.ie += self.ts * e
-        return Output(u, pos, e, s, self.k_sw, math.nan, sat)
+        return Output(u, pos, e, s, self.k_sw, math.nan, sat, STATUS_SATURATED if sat else 0)
 
 
 class ASMCDOB(SMC):
@@ -198,12 +237,12 @@ class ASMCDOB(SMC):
     def _set_state_tuple(self, v):
         self.pf, self.ie, self.z, self.k = v[:3], v[3], v[4], v[5]
 
-    def reset(self, theta: float, omega: float, force_ref: float, force: float) -> None:
-        super().reset(theta, omega, force_ref, force)
+    def _reset(self, theta: float, omega: float, force_ref: float, force: float) -> None:
+        super()._reset(theta, omega, force_ref, force)
         self.z = self.L * self.A * omega + self.r * force  # Td_hat starts at the present load
         self.k = self.k0
 
-    def step(self, theta: float, omega: float, force_ref: float, force: float) -> Output:
+    def _step(self, theta: float, omega: float, force_ref: float, force: float) -> Output:
         pos = self.pf[0]
         e, _, s, u_eq = self._surface(theta, omega)
         L, A, B, ts = self.L, self.A, self.B, self.ts
@@ -223,7 +262,7 @@ class ASMCDOB(SMC):
             abs_s = abs(s)
             k_dot = self.a * abs_s * _sign(abs_s - self.eps) if k > self.eta else self.eta  # (35)
             self.k = min(max(k + ts * k_dot, self.eta), self.kmax)
-        return Output(u, pos, e, s, k, td_hat, sat)
+        return Output(u, pos, e, s, k, td_hat, sat, STATUS_SATURATED if sat else 0)
 
 
 def make_controller(name: str, params: Params, ax: AxisConstants | None = None) -> _Base:

@@ -1,0 +1,140 @@
+"""Render context: the discrete system turned into plain data for the C templates.
+
+Templates never see SymPy: every expression is printed to C text here, every number to a C
+literal, every name checked to be a C identifier. The context is JSON-serialisable (strings,
+numbers, lists, dicts), so it can be inspected on its own (``asmcgen generate --dump-context``).
+"""
+from __future__ import annotations
+
+import re
+from typing import Any, Mapping
+
+import sympy as sp
+
+from codegen.c_printer import NUMERIC_TYPES, ControllerPrinter, c_float_literal
+from codegen.discrete import DiscreteSystem
+
+C_IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+C_KEYWORDS = frozenset("""auto break case char const continue default do double else enum extern
+float for goto if inline int long register restrict return short signed sizeof static struct
+switch typedef union unsigned void volatile while _Bool _Complex _Imaginary bool true false
+""".split())
+
+_UNIT_SYMBOLS = {n: sp.Symbol(n, positive=True) for n in ("N", "m", "s", "kg", "A")}
+
+
+def check_identifier(name: str, what: str) -> str:
+    if not C_IDENT.match(name) or name in C_KEYWORDS:
+        raise ValueError(f"{what} '{name}': expected a C identifier (letters, digits, _), "
+                         "not a keyword")
+    return name
+
+
+def _unit_expr(unit: str) -> sp.Expr:
+    """'N*m*s/rad' -> SymPy expression in N, m, s, kg, A; rad is dimensionless."""
+    if not unit:
+        return sp.S.One
+    text = unit.replace("^", "**").replace("rad", "1")
+    return sp.sympify(text, locals=_UNIT_SYMBOLS)
+
+
+def unit_of(expr: sp.Expr, units: Mapping[str, sp.Expr]) -> sp.Expr:
+    """Dimension of a dimensionally consistent expression of parameters."""
+    if expr.is_Number:
+        return sp.S.One
+    if expr.is_Symbol:
+        return units[expr.name]
+    if expr.is_Mul:
+        return sp.Mul(*[unit_of(a, units) for a in expr.args])
+    if expr.is_Pow:
+        return unit_of(expr.base, units) ** expr.exp
+    if expr.is_Add:
+        for a in expr.args:
+            if not a.is_Number:
+                return unit_of(a, units)
+        return sp.S.One
+    raise ValueError(f"cannot find the unit of {expr}")
+
+
+def _unit_text(u: sp.Expr) -> str:
+    u = sp.powsimp(sp.simplify(u))
+    if u == 1:
+        return "1"
+    return sp.sstr(u).replace("**", "^")
+
+
+def controller_context(system: DiscreteSystem, param_values: Mapping[str, float],
+                       numeric: str) -> dict[str, Any]:
+    """Everything the templates need for one controller, as plain data."""
+    ctype = NUMERIC_TYPES[numeric][0]
+    name = check_identifier(system.name, "controller name")
+    for sig in (*system.inputs, *system.states, *system.outputs, *system.flags, *system.params):
+        check_identifier(sig.name, f"{name}: signal")
+
+    coeffs = system.coefficient_values(param_values)
+    used: set[str] = set()
+    for _, e in (*system.step, *system.reset):
+        used |= {s.name for s in e.free_symbols}
+    units = {p.name: _unit_expr(p.unit) for p in system.params}
+    params = []
+    for p in system.params:
+        if p.name in used:
+            params.append({"name": p.name, "unit": p.unit, "doc": p.doc,
+                           "value": param_values[p.name],
+                           "literal": c_float_literal(param_values[p.name], numeric)})
+    for sym, expr in system.coefficients:
+        if sym.name in used:
+            params.append({"name": sym.name, "unit": _unit_text(unit_of(expr, units)),
+                           "doc": "= " + sp.sstr(expr), "value": coeffs[sym.name],
+                           "literal": c_float_literal(coeffs[sym.name], numeric)})
+
+    symbols: dict[str, str] = {}
+    symbols.update({s.name: f"in->{s.name}" for s in system.inputs})
+    symbols.update({s.name: f"st->{s.name}" for s in system.states})
+    symbols.update({p["name"]: f"p->{p['name']}" for p in params})
+    printer = ControllerPrinter(numeric, symbols, name)
+
+    locals_: list[dict[str, str]] = []
+    flag_names = {f.name for f in system.flags}
+    for sym, expr in system.step:
+        local_type = "bool" if sym.name in flag_names else ctype
+        text = printer.doprint(expr)
+        printer.symbol_map[sym.name] = sym.name  # later assignments read the local
+        locals_.append({"ctype": local_type, "name": check_identifier(sym.name, "local"),
+                        "expr": text})
+
+    reset_printer = ControllerPrinter(numeric, {k: v for k, v in symbols.items()
+                                                if not v.startswith("st->")}, name)
+    reset = [{"state": sym.name, "expr": reset_printer.doprint(expr)} for sym, expr in system.reset]
+
+    body = " ".join(l["expr"] for l in locals_) + " " + " ".join(r["expr"] for r in reset)
+    helpers = sorted(h for h in ("abs", "min", "max", "sgn") if f"{name}_{h}(" in body)
+
+    def strip(n: str) -> str:
+        return n[2:] if n.startswith("y_") else n
+
+    outputs = [{"name": strip(s.name), "local": s.name, "unit": s.unit, "doc": s.doc}
+               for s in system.outputs]
+    return {
+        "name": name,
+        "upper": name.upper(),
+        "doc": system.doc,
+        "method": system.method,
+        "ctype": ctype,
+        "numeric": numeric,
+        "inputs": [{"name": s.name, "unit": s.unit, "doc": s.doc} for s in system.inputs],
+        "outputs": outputs,
+        "flags": [{"name": strip(s.name), "local": s.name, "doc": s.doc} for s in system.flags],
+        "states": [{"name": s.name, "unit": s.unit, "doc": s.doc, "next": f"{s.name}_next"}
+                   for s in system.states],
+        "params": params,
+        "locals": locals_,
+        "finite_checks": [o["local"] for o in outputs] + [f"{s.name}_next" for s in system.states],
+        "reset": reset,
+        "reset_uses_params": any("p->" in r["expr"] for r in reset),
+        "helpers": helpers,
+        "zero": c_float_literal(0.0, numeric),
+        "one": c_float_literal(1.0, numeric),
+        "sample_time_s": system.sample_time_s,
+        "sample_time_literal": c_float_literal(system.sample_time_s, numeric),
+    }

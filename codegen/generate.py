@@ -1,0 +1,257 @@
+"""Source-drop generation: derivation -> context -> templates -> files, written atomically.
+
+Stages, each inspectable on its own:
+
+1. :func:`drop_context` -- plain data (no SymPy) from the parameters: one controller context
+   per controller (``codegen.c_context``), the golden vectors, the manifest;
+2. :func:`render_drop` -- the template list below rendered with Jinja2 (undefined variables are
+   errors) into ``{file name: text}``;
+3. :func:`write_drop` -- the files written to a temporary folder beside the target, then
+   renamed into place. A target that exists and does not carry this tool's manifest is never
+   touched; a failed run leaves the old drop as it was.
+
+Output is deterministic: the same parameters and options give byte-identical files.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any, Sequence
+
+import jinja2
+
+from codegen import __version__
+from codegen.c_context import controller_context
+from codegen.c_printer import NUMERIC_TYPES, c_float_literal
+from codegen.derive_control import CONTROLLERS, derive_controller, param_values
+from codegen.derive_plant import derive_plant
+from codegen.params import Params
+from codegen.vectors import VECTOR_RTOL, golden_cases, vector_table
+
+GENERATOR = {"name": "asmcgen", "version": __version__}
+MANIFEST_SCHEMA = 1
+TEMPLATE_DIR = Path(__file__).resolve().parent.parent / "templates"
+
+# (template, output file, scope): "drop" renders once, "controller" once per controller.
+TEMPLATES = (
+    ("status.h.j2", "asmcgen_status.h", "drop"),
+    ("controller.h.j2", "{name}.h", "controller"),
+    ("controller.c.j2", "{name}.c", "controller"),
+    ("vectors.h.j2", "{name}_vectors.h", "controller"),
+    ("selftest.h.j2", "asmcgen_selftest.h", "drop"),
+    ("selftest.c.j2", "asmcgen_selftest.c", "drop"),
+    ("example_integration.c.j2", "example_integration.c", "drop"),
+    ("README.md.j2", "README.md", "drop"),
+)
+LIBRARY_SOURCES = ("{name}.c",)  # what a firmware project compiles
+SELFTEST_SOURCES = ("asmcgen_selftest.c",)
+
+
+class GenerateError(Exception):
+    """A drop cannot be generated or written; the message is for the user."""
+
+
+def inputs_sha256(params: Params, numeric: str, controllers: Sequence[str]) -> str:
+    doc = {"parameters": json.loads(params.canonical_json()), "numeric": numeric,
+           "controllers": list(controllers), "generator": GENERATOR}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+def _command(numeric: str, controllers: Sequence[str]) -> str:
+    which = "all" if tuple(controllers) == CONTROLLERS else ",".join(controllers)
+    return f"asmcgen generate --numeric {numeric} --controller {which}"
+
+
+def drop_context(params: Params, numeric: str = "float32",
+                 controllers: Sequence[str] = CONTROLLERS) -> dict[str, Any]:
+    if numeric not in NUMERIC_TYPES:
+        raise GenerateError(f"--numeric '{numeric}': expected one of {', '.join(NUMERIC_TYPES)}")
+    for c in controllers:
+        if c not in CONTROLLERS:
+            raise GenerateError(f"--controller '{c}': expected one of {', '.join(CONTROLLERS)}, all")
+    method = params["controller.discretisation"]
+    ts = params["controller.sample_time_s"]
+    ctrl_ctx, vectors = [], {}
+    for name in controllers:
+        system = derive_controller(name, method, ts)
+        values = param_values(name, params)
+        ctx = controller_context(system, values, numeric)
+        cases, skipped = golden_cases(params, name, numeric)
+        table = vector_table([o["local"][2:] for o in ctx["outputs"]],
+                             [s["name"] for s in ctx["states"]], cases, numeric)
+
+        def lit(xs):
+            return [c_float_literal(x, numeric) for x in xs]
+
+        vectors[name] = {
+            "rows": [{"inputs": lit(r["inputs"]), "state": lit(r["state"]),
+                      "outputs": lit(r["outputs"]), "status": r["status"], "next": lit(r["next"])}
+                     for r in table["rows"]],
+            "output_tol": lit(table["output_tol"]), "state_tol": lit(table["state_tol"]),
+            "rtol_text": f"{table['rtol']:g}", "skipped": skipped,
+            "n_loop": sum(c.source == "closed-loop" for c in cases),
+            "n_random": sum(c.source == "random" for c in cases),
+        }
+        ctrl_ctx.append(ctx)
+
+    plant = derive_plant().numeric(params)
+    drop = {
+        "generator": GENERATOR,
+        "numeric": numeric,
+        "controller_names": list(controllers),
+        "inputs_sha256": inputs_sha256(params, numeric, controllers),
+        "sample_time_s": ts,
+        "command": _command(numeric, controllers),
+        "plant": {
+            "inertia_kg_m2": plant["A"],
+            "damping_nm_s_per_rad": plant["B"],
+            "lead_m": params["screw.lead_mm"] * 1e-3,
+            "contact_stiffness_n_per_m": params["contact.stiffness_n_per_m"],
+            "torque_limit_nm": params["drive.torque_limit_nm"],
+        },
+    }
+    ctype = NUMERIC_TYPES[numeric][0]
+    return {
+        "drop": drop,
+        "controllers": ctrl_ctx,
+        "vectors": vectors,
+        "ctype": ctype,
+        "zero": c_float_literal(0.0, numeric),
+        "one": c_float_literal(1.0, numeric),
+        "big": c_float_literal(1e30, numeric),
+        "vector_rtol": f"{VECTOR_RTOL[numeric]:g}",
+        "example": next(c for c in ctrl_ctx if c["name"] == (
+            "asmc_dob" if "asmc_dob" in controllers else controllers[0])),
+    }
+
+
+def _environment() -> jinja2.Environment:
+    if not TEMPLATE_DIR.is_dir():
+        raise GenerateError(f"{TEMPLATE_DIR}: template folder not found (install asmcgen from "
+                            "its source tree with 'pip install -e .')")
+    return jinja2.Environment(
+        loader=jinja2.FileSystemLoader(str(TEMPLATE_DIR)),
+        undefined=jinja2.StrictUndefined,
+        trim_blocks=True,
+        lstrip_blocks=True,
+        keep_trailing_newline=True,
+        autoescape=False,
+    )
+
+
+def manifest(ctx: dict[str, Any], files: Sequence[str]) -> dict[str, Any]:
+    """The drop described for tools: functions, types and fields in struct order."""
+    drop = ctx["drop"]
+    numeric = drop["numeric"]
+    ctype = ctx["ctype"]
+
+    def fields(items):
+        return [{"name": f["name"], "unit": f["unit"], "ctype": ctype, "frac_bits": None}
+                for f in items]
+
+    controllers = {}
+    for c in ctx["controllers"]:
+        n = c["name"]
+        controllers[n] = {
+            "init": f"{n}_init", "reset": f"{n}_reset", "step": f"{n}_step",
+            "selftest": f"{n}_selftest",
+            "params_default": f"{n}_params_default",
+            "state_type": f"{n}_state_t", "params_type": f"{n}_params_t",
+            "input_type": f"{n}_input_t", "output_type": f"{n}_output_t",
+            "header": f"{n}.h", "source": f"{n}.c",
+            "discretisation": c["method"],
+            "inputs": fields(c["inputs"]),
+            "outputs": fields(c["outputs"]) + [{"name": "status", "unit": "",
+                                                "ctype": "uint32_t", "frac_bits": None}],
+            "state": fields(c["states"]),
+            "params": [{"name": p["name"], "unit": p["unit"], "ctype": ctype,
+                        "frac_bits": None, "value": p["value"]} for p in c["params"]],
+            "vectors": len(ctx["vectors"][n]["rows"]),
+        }
+    return {
+        "schema": MANIFEST_SCHEMA,
+        "generator": drop["generator"],
+        "numeric": numeric,
+        "sample_time_s": drop["sample_time_s"],
+        "sources": sorted(f for f in files if f.endswith(".c") and f != "example_integration.c"
+                          and f not in SELFTEST_SOURCES),
+        "selftest_sources": list(SELFTEST_SOURCES),
+        "example_sources": ["example_integration.c"],
+        "headers": sorted(f for f in files if f.endswith(".h")),
+        "inputs_sha256": drop["inputs_sha256"],
+        "status_bits": {"saturated": 1, "input_fault": 2, "not_ready": 4, "numeric_fault": 8},
+        "controllers": controllers,
+        "plant": drop["plant"],
+    }
+
+
+def render_drop(ctx: dict[str, Any]) -> dict[str, str]:
+    env = _environment()
+    files: dict[str, str] = {}
+    vector_bytes = 0
+    for c in ctx["controllers"]:
+        v = ctx["vectors"][c["name"]]
+        width = 4 if ctx["drop"]["numeric"] == "float32" else 8
+        per_row = width * (len(c["inputs"]) + 2 * len(c["states"]) + len(c["outputs"])) + 4
+        vector_bytes += per_row * len(v["rows"])
+    for template, pattern, scope in TEMPLATES:
+        tpl = env.get_template(template)
+        if scope == "drop":
+            files[pattern] = tpl.render(**ctx, e=ctx["example"], vector_bytes=vector_bytes)
+        else:
+            for c in ctx["controllers"]:
+                files[pattern.format(name=c["name"])] = tpl.render(
+                    **ctx, c=c, v=ctx["vectors"][c["name"]])
+    files["manifest.json"] = json.dumps(manifest(ctx, list(files)), indent=2) + "\n"
+    return dict(sorted(files.items()))
+
+
+def _is_our_drop(path: Path) -> bool:
+    try:
+        doc = json.loads((path / "manifest.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and doc.get("generator", {}).get("name") == GENERATOR["name"]
+
+
+def write_drop(files: dict[str, str], out: Path) -> None:
+    """Replace ``out`` with exactly ``files``; see the module docstring for the rules."""
+    out = Path(out)
+    if out.exists():
+        if not out.is_dir():
+            raise GenerateError(f"{out}: exists and is not a folder; not overwritten")
+        if any(out.iterdir()) and not _is_our_drop(out):
+            raise GenerateError(f"{out}: exists and has no asmcgen manifest.json; not overwritten")
+    parent = out.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.new-", dir=parent))
+    except OSError as exc:
+        raise GenerateError(f"{parent}: cannot create the output folder: {exc.strerror}") from None
+    old = None
+    try:
+        for name, text in files.items():
+            (tmp / name).write_bytes(text.encode("utf-8"))
+        if out.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=parent))
+            os.replace(out, old / out.name)
+        os.replace(tmp, out)
+    except OSError as exc:
+        if old is not None and (old / out.name).exists() and not out.exists():
+            os.replace(old / out.name, out)  # put the previous drop back
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise GenerateError(f"{out}: cannot write the drop: {exc.strerror or exc}") from None
+    finally:
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def generate(params: Params, numeric: str = "float32", controllers: Sequence[str] = CONTROLLERS,
+             out: Path | str = "generated/float32") -> dict[str, str]:
+    files = render_drop(drop_context(params, numeric, controllers))
+    write_drop(files, Path(out))
+    return files

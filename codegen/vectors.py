@@ -1,0 +1,211 @@
+"""Golden test vectors for a drop: cases of one step, computed by the Python reference.
+
+Each case is independent: the state before the step, the inputs, and the reference's outputs,
+status and next state. Replaying a case loads the state, steps once and compares, so float32
+rounding never accumulates across cases (the per-step bound of the float32 drop).
+
+Cases come from two sources: samples of the ``paper-step`` closed loop (the reference in the
+loop with the simulated plant) and random states and inputs, a quarter of them far enough off
+to saturate the torque.
+
+A switching law is discontinuous where a switching quantity crosses its threshold (sgn(s),
+|u| against the torque limit, k against eta, |s| against eps). A case whose switching quantity
+lies within rounding distance of its threshold has two right answers; it is left out for the
+numeric type concerned. "Rounding distance" is ``64 * unit roundoff`` of the type times the
+magnitude of the terms that make up the quantity (the sum of their absolute values), found from
+the SymPy discrete system, so nothing here restates the control law.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import sympy as sp
+
+from codegen.derive_control import derive_controller, param_values
+from codegen.discrete import DiscreteSystem, _compile
+from codegen.params import Params
+
+UNIT_ROUNDOFF = {"float32": 2.0**-24, "float64": 2.0**-53}
+SWITCH_MARGIN_ULPS = 64.0
+# Per-step tolerance of a replayed case, relative to the largest magnitude of the signal
+# over all cases of the drop (see README): float64 rounding, and float32 rounding.
+VECTOR_RTOL = {"float64": 1e-12, "float32": 2e-5}
+
+
+@dataclass
+class Case:
+    inputs: dict[str, float]
+    state: dict[str, float]
+    outputs: dict[str, float]
+    status: int
+    next_state: dict[str, float]
+    source: str  # "closed-loop" or "random"
+
+
+def _magnitude(expr: sp.Basic) -> sp.Expr:
+    """The sum of the absolute values of the terms of ``expr`` (an upper bound of |expr|
+    and the scale of its rounding error)."""
+    if isinstance(expr, sp.Symbol):
+        return sp.Symbol(f"M_{expr.name}", nonnegative=True)
+    if expr.is_Number:
+        return sp.Abs(expr)
+    if expr.is_Add or expr.is_Mul:
+        parts = [_magnitude(a) for a in expr.args]
+        return sp.Add(*parts) if expr.is_Add else sp.Mul(*parts)
+    if isinstance(expr, sp.sign):
+        return sp.S.One
+    if isinstance(expr, sp.Abs):
+        return _magnitude(expr.args[0])
+    if isinstance(expr, (sp.Min, sp.Max)):
+        return sp.Max(*[_magnitude(a) for a in expr.args])
+    if isinstance(expr, sp.Piecewise):
+        return sp.Max(*[_magnitude(e) for e, _ in expr.args])
+    if isinstance(expr, sp.Pow) and expr.exp.is_Integer and expr.exp > 0:
+        return _magnitude(expr.base) ** expr.exp
+    if isinstance(expr, sp.logic.boolalg.Boolean):
+        return sp.S.Zero
+    raise ValueError(f"no magnitude rule for {expr}")
+
+
+def _switches(system: DiscreteSystem) -> list[sp.Expr]:
+    """The quantities whose sign decides a branch: arguments of sgn, lhs - rhs of comparisons."""
+    found: list[sp.Expr] = []
+    for _, expr in system.step:
+        for node in sp.preorder_traversal(expr):
+            if isinstance(node, sp.sign):
+                found.append(node.args[0])
+            elif isinstance(node, sp.core.relational.Relational):
+                found.append(node.lhs - node.rhs)
+    unique: list[sp.Expr] = []
+    for f in found:
+        if f not in unique:
+            unique.append(f)
+    return unique
+
+
+class AmbiguityCheck:
+    """Tells whether a (state, inputs) case is within rounding distance of a switch."""
+
+    def __init__(self, system: DiscreteSystem, values: dict[str, float]):
+        known = {**values, **system.coefficient_values(values)}
+        self._known = {f"M_{k}": abs(v) for k, v in known.items()}
+        self._step = _compile(system.step, known)
+        mags = [(sp.Symbol(f"M_{sym.name}"), _magnitude(e)) for sym, e in system.step]
+        self._mag = _compile(mags, self._known)
+        sw = _switches(system)
+        self._sw = _compile([(sp.Symbol(f"sw{i}"), f) for i, f in enumerate(sw)], known)
+        self._swmag = _compile([(sp.Symbol(f"swm{i}"), _magnitude(f)) for i, f in enumerate(sw)],
+                               self._known)
+        self.count = len(sw)
+
+    def margin(self, inputs: dict[str, float], state: dict[str, float]) -> float:
+        """min over switches of |quantity| / magnitude (inf when there is no switch)."""
+        env = self._step(inputs, state)
+        menv = self._mag({f"M_{k}": abs(float(v)) for k, v in {**inputs, **state}.items()}, {})
+        sw = self._sw(env, {})
+        swm = self._swmag(menv, {})
+        worst = math.inf
+        for i in range(self.count):
+            q, mag = float(sw[f"sw{i}"]), float(swm[f"swm{i}"])
+            if q == 0.0:  # an exact cancellation (s = 0 after a reset, k = eta): the same in
+                continue  # every type, since both sides round alike
+            worst = min(worst, abs(q) / mag if mag > 0 else math.inf)
+        return worst
+
+
+def _random_case(rng: np.random.Generator, force_per_rad: float) -> tuple[dict, dict]:
+    far = rng.random() < 0.25
+    spread = 1.0 if far else 0.002
+    theta = rng.uniform(-0.2, 600.0 / force_per_rad)
+    omega = rng.normal(0.0, 2.0)
+    inputs = {"theta": theta, "omega": omega, "force_ref": rng.uniform(0.0, 600.0),
+              "force": rng.uniform(0.0, 600.0)}
+    state = {"pf_pos": theta + rng.normal(0.0, spread),
+             "pf_vel": omega + rng.normal(0.0, 10.0 * spread), "pf_acc": rng.normal(0.0, 5.0),
+             "ie": rng.normal(0.0, 1e-4), "xi": rng.normal(0.0, 1.0),
+             "z": rng.normal(0.0, 0.5) + 3.0 * omega,
+             "k": float(rng.choice([0.01, 0.02, rng.uniform(0.01, 1.0)]))}
+    return inputs, state
+
+
+def _reference_case(ctrl, inputs, state, source) -> Case:
+    ctrl.set_state(state)
+    out = ctrl.step(**inputs)
+    outputs = {f: getattr(out, f) for f in ("torque", "theta_d", "error", "s", "k", "td_hat")}
+    return Case(dict(inputs), dict(state), outputs, out.status, ctrl.get_state(), source)
+
+
+def golden_cases(params: Params, name: str, numeric: str, n_loop: int = 300,
+                 n_random: int = 200) -> tuple[list[Case], int]:
+    """Cases for one controller, and how many candidates were left out as ambiguous."""
+    from firmware_sim.closed_loop import simulate
+    from firmware_sim.physics import axis_constants
+    from firmware_sim.reference import make_controller
+
+    system = derive_controller(name, params["controller.discretisation"],
+                               params["controller.sample_time_s"])
+    check = AmbiguityCheck(system, param_values(name, params))
+    limit = SWITCH_MARGIN_ULPS * UNIT_ROUNDOFF[numeric]
+    states = [s.name for s in system.states]
+
+    recorded: list[tuple[dict, dict]] = []
+
+    class Recorder:
+        def __init__(self, ctrl):
+            self.ctrl = ctrl
+
+        def reset(self, *args):
+            self.ctrl.reset(*args)
+
+        def step(self, theta, omega, force_ref, force):
+            recorded.append(({"theta": theta, "omega": omega, "force_ref": force_ref,
+                              "force": force}, self.ctrl.get_state()))
+            return self.ctrl.step(theta, omega, force_ref, force)
+
+    simulate(params, "paper-step", name, make=lambda n, p: Recorder(make_controller(n, p)))
+    ctrl = make_controller(name, params)
+    cases: list[Case] = []
+    skipped = 0
+    stride = max(1, len(recorded) // n_loop)
+    for inputs, state in recorded[::stride]:
+        if len([c for c in cases if c.source == "closed-loop"]) >= n_loop:
+            break
+        if check.margin(inputs, state) < limit:
+            skipped += 1
+            continue
+        cases.append(_reference_case(ctrl, inputs, state, "closed-loop"))
+
+    rng = np.random.default_rng(params["sensors.noise_seed"] + 1000)
+    force_per_rad = axis_constants(params).force_per_rad_n
+    n = 0
+    while n < n_random:
+        inputs, full = _random_case(rng, force_per_rad)
+        state = {k: full[k] for k in states}
+        if check.margin(inputs, state) < limit:
+            skipped += 1
+            continue
+        cases.append(_reference_case(ctrl, inputs, state, "random"))
+        n += 1
+    return cases, skipped
+
+
+def vector_table(system_outputs: list[str], system_states: list[str], cases: list[Case],
+                 numeric: str) -> dict[str, Any]:
+    """Plain data for the vectors template: rows and per-signal tolerances."""
+    rtol = VECTOR_RTOL[numeric]
+
+    def scale(values):
+        m = max((abs(v) for v in values), default=0.0)
+        return m if m > 0 else 1.0
+
+    out_tol = [rtol * scale(c.outputs[o] for c in cases) for o in system_outputs]
+    state_tol = [rtol * scale(c.next_state[s] for c in cases) for s in system_states]
+    return {"rtol": rtol, "output_tol": out_tol, "state_tol": state_tol, "rows": [
+        {"inputs": [c.inputs[k] for k in ("theta", "omega", "force_ref", "force")],
+         "state": [c.state[s] for s in system_states],
+         "outputs": [c.outputs[o] for o in system_outputs],
+         "status": c.status,
+         "next": [c.next_state[s] for s in system_states]} for c in cases]}

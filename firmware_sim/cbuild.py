@@ -1,0 +1,142 @@
+"""Build a generated source drop with cffi (API mode) and drive it from Python.
+
+The drop is compiled as it is, from its folder (no edited copy). The cffi declarations are
+made from the drop's ``manifest.json``, so nothing here parses C. Builds are cached by the
+SHA-256 of the drop's files.
+"""
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+import math
+import os
+import sys
+from pathlib import Path
+from types import ModuleType
+from typing import Any, Mapping
+
+from firmware_sim.reference import Output
+
+# The host build: strict C99, no contraction into fused multiply-add (so the host computes
+# exactly the operations the source writes), optimised.
+HOST_CFLAGS = ("-std=c99", "-O2", "-ffp-contract=off")
+DEFAULT_CACHE = Path(os.environ.get("ASMCGEN_BUILD_DIR", Path.home() / ".cache" / "asmcgen"))
+
+
+def drop_digest(drop: Path) -> str:
+    h = hashlib.sha256()
+    for f in sorted(Path(drop).iterdir()):
+        if f.is_file():
+            h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def cdef_from_manifest(man: Mapping[str, Any]) -> str:
+    lines: list[str] = []
+    for name, c in man["controllers"].items():
+        def struct(fields, tname, extra=()):
+            body = "".join(f"    {f['ctype']} {f['name']};\n" for f in fields)
+            body += "".join(f"    {x};\n" for x in extra)
+            return f"typedef struct {{\n{body}    ...;\n}} {tname};\n"
+
+        lines.append(struct(c["inputs"], c["input_type"]))
+        lines.append(struct(c["outputs"], c["output_type"]))
+        lines.append(struct(c["params"], c["params_type"]))
+        lines.append(struct(c["state"], c["state_type"],
+                            (f"const {c['params_type']} *p", "_Bool ready")))
+        ct = c["inputs"][0]["ctype"]
+        lines.append(f"extern const {c['params_type']} {c['params_default']};\n")
+        lines.append(f"void {c['init']}({c['state_type']} *st, const {c['params_type']} *p);\n")
+        lines.append(f"void {c['reset']}({c['state_type']} *st, const {c['input_type']} *in);\n")
+        lines.append(f"void {c['step']}({c['state_type']} *st, const {c['input_type']} *in, "
+                     f"{c['output_type']} *out);\n")
+        lines.append(f"int32_t {c['selftest']}({ct} *max_dev);\n")
+    ct = next(iter(man["controllers"].values()))["inputs"][0]["ctype"]
+    lines.append(f"int32_t asmcgen_selftest({ct} *max_dev);\n")
+    return "".join(lines)
+
+
+def build(drop: Path | str, cache: Path | None = None, with_selftest: bool = True) -> ModuleType:
+    """Compile the drop into a Python extension and import it (cached)."""
+    import cffi
+
+    drop = Path(drop).resolve()
+    man = json.loads((drop / "manifest.json").read_text())
+    digest = drop_digest(drop)[:16]
+    modname = f"_asmcgen_{man['numeric']}_{digest}"
+    if modname in sys.modules:
+        return sys.modules[modname]
+    outdir = Path(cache or DEFAULT_CACHE) / modname
+    outdir.mkdir(parents=True, exist_ok=True)
+    existing = sorted(outdir.glob(f"{modname}*.so"))
+    if not existing:
+        ffi = cffi.FFI()
+        ffi.cdef(cdef_from_manifest(man))
+        headers = "".join(f'#include "{h}"\n' for h in man["headers"] if not h.endswith("_vectors.h"))
+        sources = [str(drop / s) for s in man["sources"]]
+        if with_selftest:
+            sources += [str(drop / s) for s in man["selftest_sources"]]
+        ffi.set_source(modname, headers, sources=sources, include_dirs=[str(drop)],
+                       extra_compile_args=list(HOST_CFLAGS))
+        so = ffi.compile(tmpdir=str(outdir), verbose=False)
+        existing = [Path(so)]
+    spec = importlib.util.spec_from_file_location(modname, existing[0])
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    mod.manifest = man
+    sys.modules[modname] = mod
+    return mod
+
+
+class CController:
+    """A generated controller behind the same interface as the Python reference."""
+
+    def __init__(self, mod: ModuleType, name: str):
+        c = mod.manifest["controllers"][name]
+        self.mod, self.ffi, self.lib = mod, mod.ffi, mod.lib
+        self.name = name
+        self.state_names = [f["name"] for f in c["state"]]
+        self.output_names = [f["name"] for f in c["outputs"] if f["name"] != "status"]
+        self._st = self.ffi.new(f"{c['state_type']} *")
+        self._in = self.ffi.new(f"{c['input_type']} *")
+        self._out = self.ffi.new(f"{c['output_type']} *")
+        self._step = getattr(self.lib, c["step"])
+        self._reset = getattr(self.lib, c["reset"])
+        # A RAM copy of the const default parameters (cffi reads a const struct by value).
+        self.params = self.ffi.new(f"{c['params_type']} *", getattr(self.lib, c["params_default"]))
+        getattr(self.lib, c["init"])(self._st, self.params)
+
+    def reset(self, theta: float, omega: float, force_ref: float, force: float) -> None:
+        i = self._in
+        i.theta, i.omega, i.force_ref, i.force = theta, omega, force_ref, force
+        self._reset(self._st, i)
+
+    def step(self, theta: float, omega: float, force_ref: float, force: float) -> Output:
+        i, o = self._in, self._out
+        i.theta, i.omega, i.force_ref, i.force = theta, omega, force_ref, force
+        self._step(self._st, i, o)
+        names = self.output_names
+        nan = math.nan
+        return Output(torque=o.torque, theta_d=o.theta_d, error=o.error,
+                      s=o.s if "s" in names else nan, k=o.k if "k" in names else nan,
+                      td_hat=o.td_hat if "td_hat" in names else nan,
+                      saturated=bool(o.status & 1), status=int(o.status))
+
+    @property
+    def ready(self) -> bool:
+        return bool(self._st.ready)
+
+    def get_state(self) -> dict[str, float]:
+        return {n: float(getattr(self._st, n)) for n in self.state_names}
+
+    def set_state(self, state: Mapping[str, float]) -> None:
+        for n in self.state_names:
+            setattr(self._st, n, state[n])
+        self._st.ready = True
+
+    def state_bytes(self) -> bytes:
+        return bytes(self.ffi.buffer(self._st))
+
+    def load_state_bytes(self, data: bytes) -> None:
+        self.ffi.buffer(self._st)[:] = data
