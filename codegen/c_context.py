@@ -11,7 +11,7 @@ from typing import Any, Mapping
 
 import sympy as sp
 
-from codegen.c_printer import NUMERIC_TYPES, ControllerPrinter, c_float_literal
+from codegen.c_printer import NUMERIC_TYPES, PRINTERS, c_float_literal
 from codegen.discrete import DiscreteSystem
 
 C_IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
@@ -92,7 +92,7 @@ def controller_context(system: DiscreteSystem, param_values: Mapping[str, float]
     symbols.update({s.name: f"in->{s.name}" for s in system.inputs})
     symbols.update({s.name: f"st->{s.name}" for s in system.states})
     symbols.update({p["name"]: f"p->{p['name']}" for p in params})
-    printer = ControllerPrinter(numeric, symbols, name)
+    printer = PRINTERS[numeric](symbols, name)
 
     locals_: list[dict[str, str]] = []
     flag_names = {f.name for f in system.flags}
@@ -103,8 +103,8 @@ def controller_context(system: DiscreteSystem, param_values: Mapping[str, float]
         locals_.append({"ctype": local_type, "name": check_identifier(sym.name, "local"),
                         "expr": text})
 
-    reset_printer = ControllerPrinter(numeric, {k: v for k, v in symbols.items()
-                                                if not v.startswith("st->")}, name)
+    reset_printer = PRINTERS[numeric]({k: v for k, v in symbols.items()
+                                       if not v.startswith("st->")}, name)
     reset = [{"state": sym.name, "expr": reset_printer.doprint(expr)} for sym, expr in system.reset]
 
     body = " ".join(l["expr"] for l in locals_) + " " + " ".join(r["expr"] for r in reset)

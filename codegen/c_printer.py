@@ -119,3 +119,18 @@ class ControllerPrinter(C99CodePrinter):
 
     def _print_Not(self, expr):
         return f"(!{self.parenthesize(expr.args[0], 100)})"
+
+
+class Float32Printer(ControllerPrinter):
+    """float: literals with f, no double anywhere."""
+
+    def __init__(self, symbols: Mapping[str, str], helper_prefix: str):
+        super().__init__("float32", symbols, helper_prefix)
+
+
+class Float64Printer(ControllerPrinter):
+    def __init__(self, symbols: Mapping[str, str], helper_prefix: str):
+        super().__init__("float64", symbols, helper_prefix)
+
+
+PRINTERS = {"float32": Float32Printer, "float64": Float64Printer}
