@@ -127,6 +127,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     make = None
     if args.impl == "c":
         make = _c_controllers(params, args.numeric, _controllers(args.controller))
+    elif args.impl == "fixed":
+        from codegen.fixed_design import fixed_program
+        from firmware_sim.fixed_model import FixedModel
+
+        make = lambda name, p: FixedModel(fixed_program(p, name))  # noqa: E731
     traces = [simulate(params, args.scenario, c, make=make) for c in _controllers(args.controller)]
     metrics = {tr.controller: trace_metrics(tr) for tr in traces}
     table = format_table(args.scenario, SCENARIOS[args.scenario], metrics,
@@ -139,7 +144,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if json_path is not None:
         doc = {
             "scenario": args.scenario,
-            "impl": args.impl if args.impl == "python" else f"c-{args.numeric}",
+            "impl": f"c-{args.numeric}" if args.impl == "c" else args.impl,
             "parameters_sha256": params.sha256(),
             "controllers": {n: metrics_for_json(m) for n, m in metrics.items()},
         }
@@ -164,6 +169,14 @@ def cmd_generate(args: argparse.Namespace) -> int:
     from codegen.generate import GenerateError, generate
 
     params = _load(args)
+    if args.explain:
+        if args.numeric != "fixed":
+            raise UserError("--explain: expected --numeric fixed (float drops have no formats)")
+        from codegen.fixed_design import explain
+
+        for name in _controllers(args.controller):
+            print(explain(params, name))
+            print()
     out = Path(args.out) if args.out else Path("generated") / args.numeric
     t0 = time.perf_counter()
     try:
@@ -196,10 +209,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scenario", default="paper-step", help="scenario name (see --list)")
     s.add_argument("--list", action="store_true", help="list the scenarios and exit")
     s.add_argument("--controller", choices=CONTROLLER_CHOICES, default="all")
-    s.add_argument("--impl", choices=("python", "c"), default="python",
-                   help="controller in the loop: the Python reference, or the generated C "
-                        "built with cffi (software in the loop)")
-    s.add_argument("--numeric", choices=("float32", "float64"), default="float32",
+    s.add_argument("--impl", choices=("python", "c", "fixed"), default="python",
+                   help="controller in the loop: the Python reference, the generated C built "
+                        "with cffi (software in the loop), or the bit-exact Python model of "
+                        "the fixed-point controller")
+    s.add_argument("--numeric", choices=("float32", "float64", "fixed"), default="float32",
                    help="numeric type of the generated C for --impl c (default: float32)")
     s.add_argument("--out", default="results", metavar="DIR",
                    help="folder for the JSON metrics, the report and the plots (default: "
@@ -210,7 +224,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     g = sub.add_parser("generate", help="generate the C source drop")
     _add_config_args(g)
-    g.add_argument("--numeric", choices=("float32", "float64"), default="float32")
+    g.add_argument("--numeric", choices=("float32", "float64", "fixed"), default="float32")
+    g.add_argument("--explain", action="store_true",
+                   help="with --numeric fixed: print the format table (signal, range, format, "
+                        "resolution, worst-case error) of every controller")
     g.add_argument("--controller", choices=CONTROLLER_CHOICES, default="all")
     g.add_argument("--out", metavar="DIR",
                    help="output folder (default: generated/<numeric>); an existing folder is "

@@ -36,8 +36,9 @@ GENERATOR = {"name": "asmcgen", "version": __version__}
 MANIFEST_SCHEMA = 1
 TEMPLATE_DIR = Path(__file__).resolve().parent.parent / "templates"
 
+NUMERICS = ("float32", "float64", "fixed")
 # (template, output file, scope): "drop" renders once, "controller" once per controller.
-TEMPLATES = (
+FLOAT_TEMPLATES = (
     ("status.h.j2", "asmcgen_status.h", "drop"),
     ("controller.h.j2", "{name}.h", "controller"),
     ("controller.c.j2", "{name}.c", "controller"),
@@ -47,6 +48,18 @@ TEMPLATES = (
     ("example_integration.c.j2", "example_integration.c", "drop"),
     ("README.md.j2", "README.md", "drop"),
 )
+FIXED_TEMPLATES = (
+    ("status.h.j2", "asmcgen_status.h", "drop"),
+    ("fixed.h.j2", "asmcgen_fixed.h", "drop"),
+    ("fixed_controller.h.j2", "{name}.h", "controller"),
+    ("fixed_controller.c.j2", "{name}.c", "controller"),
+    ("fixed_vectors.h.j2", "{name}_vectors.h", "controller"),
+    ("selftest.h.j2", "asmcgen_selftest.h", "drop"),
+    ("fixed_selftest.c.j2", "asmcgen_selftest.c", "drop"),
+    ("example_integration.c.j2", "example_integration.c", "drop"),
+    ("README.md.j2", "README.md", "drop"),
+)
+TEMPLATES = {"float32": FLOAT_TEMPLATES, "float64": FLOAT_TEMPLATES, "fixed": FIXED_TEMPLATES}
 LIBRARY_SOURCES = ("{name}.c",)  # what a firmware project compiles
 SELFTEST_SOURCES = ("asmcgen_selftest.c",)
 
@@ -68,14 +81,16 @@ def _command(numeric: str, controllers: Sequence[str]) -> str:
 
 def drop_context(params: Params, numeric: str = "float32",
                  controllers: Sequence[str] = CONTROLLERS) -> dict[str, Any]:
-    if numeric not in NUMERIC_TYPES:
-        raise GenerateError(f"--numeric '{numeric}': expected one of {', '.join(NUMERIC_TYPES)}")
+    if numeric not in NUMERICS:
+        raise GenerateError(f"--numeric '{numeric}': expected one of {', '.join(NUMERICS)}")
     for c in controllers:
         if c not in CONTROLLERS:
             raise GenerateError(f"--controller '{c}': expected one of {', '.join(CONTROLLERS)}, all")
     method = params["controller.discretisation"]
     ts = params["controller.sample_time_s"]
     ctrl_ctx, vectors = [], {}
+    if numeric == "fixed":
+        return _fixed_drop_context(params, controllers)
     for name in controllers:
         system = derive_controller(name, method, ts)
         values = param_values(name, params)
@@ -98,6 +113,44 @@ def drop_context(params: Params, numeric: str = "float32",
         }
         ctrl_ctx.append(ctx)
 
+    return _finish_context(params, numeric, controllers, ctrl_ctx, vectors)
+
+
+def _fixed_drop_context(params: Params, controllers: Sequence[str]) -> dict[str, Any]:
+    from codegen.fixed_context import fixed_controller_context
+    from codegen.fixed_design import fixed_program, meaningful_increments
+    from codegen.fixed_point import check_increments
+    from codegen.vectors import fixed_golden_cases
+
+    ctrl_ctx, vectors = [], {}
+    for name in controllers:
+        system = derive_controller(name, params["controller.discretisation"],
+                                   params["controller.sample_time_s"])
+        prog = fixed_program(params, name)
+        try:
+            check_increments(prog, meaningful_increments(params, name))
+        except ValueError as exc:
+            raise GenerateError(str(exc)) from None
+        ctx = fixed_controller_context(prog, system.doc, system.method, system.sample_time_s)
+        cases = fixed_golden_cases(params, name, prog)
+        outs = [o["name"] for o in ctx["outputs"]]
+        sts = [s["name"] for s in ctx["states"]]
+        ins = [i["name"] for i in ctx["inputs"]]
+        vectors[name] = {
+            "rows": [{"inputs": [c["inputs"][k] for k in ins],
+                      "state": [c["state"][k] for k in sts],
+                      "outputs": [c["outputs"][k] for k in outs], "status": c["status"],
+                      "next": [c["next"][k] for k in sts]} for c in cases],
+            "n_loop": sum(c["source"] == "closed-loop" for c in cases),
+            "n_random": sum(c["source"] == "random" for c in cases),
+        }
+        ctrl_ctx.append(ctx)
+    return _finish_context(params, "fixed", controllers, ctrl_ctx, vectors)
+
+
+def _finish_context(params: Params, numeric: str, controllers: Sequence[str],
+                    ctrl_ctx: list[dict[str, Any]], vectors: dict[str, Any]) -> dict[str, Any]:
+    ts = params["controller.sample_time_s"]
     plant = derive_plant().numeric(params)
     drop = {
         "generator": GENERATOR,
@@ -114,16 +167,17 @@ def drop_context(params: Params, numeric: str = "float32",
             "torque_limit_nm": params["drive.torque_limit_nm"],
         },
     }
-    ctype = NUMERIC_TYPES[numeric][0]
+    fixed = numeric == "fixed"
+    ctype = "int32_t" if fixed else NUMERIC_TYPES[numeric][0]
     return {
         "drop": drop,
         "controllers": ctrl_ctx,
         "vectors": vectors,
         "ctype": ctype,
-        "zero": c_float_literal(0.0, numeric),
-        "one": c_float_literal(1.0, numeric),
-        "big": c_float_literal(1e30, numeric),
-        "vector_rtol": f"{VECTOR_RTOL[numeric]:g}",
+        "zero": "0" if fixed else c_float_literal(0.0, numeric),
+        "one": "1" if fixed else c_float_literal(1.0, numeric),
+        "big": "0" if fixed else c_float_literal(1e30, numeric),
+        "vector_rtol": "0 (bit for bit)" if fixed else f"{VECTOR_RTOL[numeric]:g}",
         "example": next(c for c in ctrl_ctx if c["name"] == (
             "asmc_dob" if "asmc_dob" in controllers else controllers[0])),
     }
@@ -150,8 +204,8 @@ def manifest(ctx: dict[str, Any], files: Sequence[str]) -> dict[str, Any]:
     ctype = ctx["ctype"]
 
     def fields(items):
-        return [{"name": f["name"], "unit": f["unit"], "ctype": ctype, "frac_bits": None}
-                for f in items]
+        return [{"name": f["name"], "unit": f["unit"], "ctype": ctype,
+                 "frac_bits": f.get("frac")} for f in items]
 
     controllers = {}
     for c in ctx["controllers"]:
@@ -168,8 +222,8 @@ def manifest(ctx: dict[str, Any], files: Sequence[str]) -> dict[str, Any]:
             "outputs": fields(c["outputs"]) + [{"name": "status", "unit": "",
                                                 "ctype": "uint32_t", "frac_bits": None}],
             "state": fields(c["states"]),
-            "params": [{"name": p["name"], "unit": p["unit"], "ctype": ctype,
-                        "frac_bits": None, "value": p["value"]} for p in c["params"]],
+            "params": [{"name": p["name"], "unit": p.get("unit", ""), "ctype": ctype,
+                        "frac_bits": p.get("frac"), "value": p["value"]} for p in c["params"]],
             "vectors": len(ctx["vectors"][n]["rows"]),
         }
     return {
@@ -183,7 +237,8 @@ def manifest(ctx: dict[str, Any], files: Sequence[str]) -> dict[str, Any]:
         "example_sources": ["example_integration.c"],
         "headers": sorted(f for f in files if f.endswith(".h")),
         "inputs_sha256": drop["inputs_sha256"],
-        "status_bits": {"saturated": 1, "input_fault": 2, "not_ready": 4, "numeric_fault": 8},
+        "status_bits": {"saturated": 1, "input_fault": 2, "not_ready": 4, "numeric_fault": 8,
+                        "input_range": 16},
         "controllers": controllers,
         "plant": drop["plant"],
     }
@@ -195,10 +250,10 @@ def render_drop(ctx: dict[str, Any]) -> dict[str, str]:
     vector_bytes = 0
     for c in ctx["controllers"]:
         v = ctx["vectors"][c["name"]]
-        width = 4 if ctx["drop"]["numeric"] == "float32" else 8
+        width = 8 if ctx["drop"]["numeric"] == "float64" else 4
         per_row = width * (len(c["inputs"]) + 2 * len(c["states"]) + len(c["outputs"])) + 4
         vector_bytes += per_row * len(v["rows"])
-    for template, pattern, scope in TEMPLATES:
+    for template, pattern, scope in TEMPLATES[ctx["drop"]["numeric"]]:
         tpl = env.get_template(template)
         if scope == "drop":
             files[pattern] = tpl.render(**ctx, e=ctx["example"], vector_bytes=vector_bytes)

@@ -140,6 +140,15 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         "load_pulse_start_s": _nonneg(1e3),
         "load_pulse_length_s": _nonneg(1e3),
     },
+    "fixed": {
+        "theta_min_rad": Spec("float", -1e3, 1e3),
+        "theta_max_rad": Spec("float", -1e3, 1e3),
+        "omega_max_rad_s": _pos(1e5),
+        "force_ref_max_n": _pos(1e6),
+        "force_min_n": Spec("float", -1e6, 1e6),
+        "force_max_n": Spec("float", -1e6, 1e6),
+        "margin_pct": _nonneg(400.0),
+    },
     "mismatch": {
         "inertia_scale": _pos(100.0),
         "damping_scale": _nonneg(100.0),
@@ -246,6 +255,11 @@ def _check_cross(origin: str, values: Mapping[str, Mapping[str, Any]]) -> None:
             f"{origin}: key 'reference.duration_s' = {r['duration_s']!r}: expected more than "
             f"step_time_s + settle_window_s = {r['step_time_s'] + r['settle_window_s']:g} s"
         )
+    fx = values["fixed"]
+    for lo, hi in (("theta_min_rad", "theta_max_rad"), ("force_min_n", "force_max_n")):
+        if not fx[lo] < fx[hi]:
+            raise ConfigError(f"{origin}: key 'fixed.{hi}' = {fx[hi]!r}: expected more than "
+                              f"fixed.{lo} = {fx[lo]:g}")
     ts = values["controller"]["sample_time_s"]
     if r["duration_s"] / ts > 5e6:
         raise ConfigError(

@@ -209,3 +209,57 @@ def vector_table(system_outputs: list[str], system_states: list[str], cases: lis
          "outputs": [c.outputs[o] for o in system_outputs],
          "status": c.status,
          "next": [c.next_state[s] for s in system_states]} for c in cases]}
+
+
+EXTREME_RAW = (-(2**31), 2**31 - 1, 0, -1, 1, 0x55555555, -0x55555556, 0x2AAAAAAA, -0x2AAAAAAB)
+
+
+def fixed_random_case(rng: np.random.Generator, prog) -> tuple[dict[str, int], dict[str, int]]:
+    """Raw inputs and state: mostly inside the declared and analysed ranges, some outside,
+    some extreme bit patterns."""
+    def pick(lo: int, hi: int) -> int:
+        u = rng.random()
+        if u < 0.7:
+            return int(rng.integers(lo, hi, endpoint=True))
+        if u < 0.9:  # outside the range, still representable
+            span = hi - lo
+            return int(np.clip(rng.integers(lo - span, hi + span, endpoint=True), -(2**31), 2**31 - 1))
+        return int(rng.choice(EXTREME_RAW))
+
+    inputs = {i["name"]: pick(i["lo_raw"], i["hi_raw"]) for i in prog.inputs}
+    state = {}
+    for s in prog.states:
+        scale = 2.0 ** s["frac"]
+        lo = max(-(2**31), int(s["range"].lo * scale))
+        hi = min(2**31 - 1, int(s["range"].hi * scale))
+        state[s["name"]] = pick(lo, hi)
+    return inputs, state
+
+
+def fixed_golden_cases(params: Params, name: str, prog, n_loop: int = 300,
+                       n_random: int = 200) -> list[dict[str, Any]]:
+    """Bit-exact cases from the Python fixed-point model."""
+    from firmware_sim.closed_loop import simulate
+    from firmware_sim.fixed_model import FixedModel
+
+    recorded: list[tuple[dict, dict]] = []
+
+    class Recorder(FixedModel):
+        def step_raw(self, raw_inputs):
+            recorded.append((dict(raw_inputs), dict(self.state)))
+            return super().step_raw(raw_inputs)
+
+    simulate(params, "paper-step", name, make=lambda n, p: Recorder(prog))
+    stride = max(1, len(recorded) // n_loop)
+    candidates = [(i, s, "closed-loop") for i, s in recorded[::stride][:n_loop]]
+    rng = np.random.default_rng(params["sensors.noise_seed"] + 2000)
+    candidates += [(*fixed_random_case(rng, prog), "random") for _ in range(n_random)]
+    model = FixedModel(prog)
+    cases = []
+    for inputs, state, source in candidates:
+        model.state = dict(state)
+        model.ready = True
+        outputs, status = model.step_raw(inputs)
+        cases.append({"inputs": inputs, "state": state, "outputs": outputs, "status": status,
+                      "next": dict(model.state), "source": source})
+    return cases

@@ -16,6 +16,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any, Mapping
 
+from firmware_sim.fixed_model import from_raw, to_raw
 from firmware_sim.reference import Output
 
 # The host build: strict C99, no contraction into fused multiply-add (so the host computes
@@ -101,38 +102,72 @@ class CController:
         self._st = self.ffi.new(f"{c['state_type']} *")
         self._in = self.ffi.new(f"{c['input_type']} *")
         self._out = self.ffi.new(f"{c['output_type']} *")
+        # fixed point: physical values <-> raw int32 with the manifest's formats
+        self.in_frac = {f["name"]: f["frac_bits"] for f in c["inputs"]}
+        self.out_frac = {f["name"]: f["frac_bits"] for f in c["outputs"]}
+        self.state_frac = {f["name"]: f["frac_bits"] for f in c["state"]}
+        self.fixed = mod.manifest["numeric"] == "fixed"
         self._step = getattr(self.lib, c["step"])
         self._reset = getattr(self.lib, c["reset"])
         # A RAM copy of the const default parameters (cffi reads a const struct by value).
         self.params = self.ffi.new(f"{c['params_type']} *", getattr(self.lib, c["params_default"]))
         getattr(self.lib, c["init"])(self._st, self.params)
 
-    def reset(self, theta: float, omega: float, force_ref: float, force: float) -> None:
+    def _load(self, theta: float, omega: float, force_ref: float, force: float):
         i = self._in
-        i.theta, i.omega, i.force_ref, i.force = theta, omega, force_ref, force
-        self._reset(self._st, i)
+        vals = (("theta", theta), ("omega", omega), ("force_ref", force_ref), ("force", force))
+        for name, v in vals:
+            setattr(i, name, to_raw(v, self.in_frac[name]) if self.fixed else v)
+        return i
+
+    def _value(self, name: str) -> float:
+        v = getattr(self._out, name)
+        return from_raw(v, self.out_frac[name]) if self.fixed else v
+
+    def reset(self, theta: float, omega: float, force_ref: float, force: float) -> None:
+        self._reset(self._st, self._load(theta, omega, force_ref, force))
 
     def step(self, theta: float, omega: float, force_ref: float, force: float) -> Output:
-        i, o = self._in, self._out
-        i.theta, i.omega, i.force_ref, i.force = theta, omega, force_ref, force
-        self._step(self._st, i, o)
+        self._step(self._st, self._load(theta, omega, force_ref, force), self._out)
         names = self.output_names
         nan = math.nan
-        return Output(torque=o.torque, theta_d=o.theta_d, error=o.error,
-                      s=o.s if "s" in names else nan, k=o.k if "k" in names else nan,
-                      td_hat=o.td_hat if "td_hat" in names else nan,
-                      saturated=bool(o.status & 1), status=int(o.status))
+        st = int(self._out.status)
+        return Output(torque=self._value("torque"), theta_d=self._value("theta_d"),
+                      error=self._value("error"),
+                      s=self._value("s") if "s" in names else nan,
+                      k=self._value("k") if "k" in names else nan,
+                      td_hat=self._value("td_hat") if "td_hat" in names else nan,
+                      saturated=bool(st & 1), status=st)
+
+    def step_raw(self, raw_inputs: Mapping[str, int]) -> tuple[dict[str, int], int]:
+        """Fixed point: raw int32 in, raw int32 out (the C's own interface)."""
+        for k, v in raw_inputs.items():
+            setattr(self._in, k, v)
+        self._step(self._st, self._in, self._out)
+        return {n: int(getattr(self._out, n)) for n in self.output_names}, int(self._out.status)
+
+    def raw_state(self) -> dict[str, int]:
+        return {n: int(getattr(self._st, n)) for n in self.state_names}
+
+    def set_raw_state(self, state: Mapping[str, int]) -> None:
+        for n in self.state_names:
+            setattr(self._st, n, state[n])
+        self._st.ready = True
 
     @property
     def ready(self) -> bool:
         return bool(self._st.ready)
 
     def get_state(self) -> dict[str, float]:
+        if self.fixed:
+            return {n: from_raw(int(getattr(self._st, n)), self.state_frac[n])
+                    for n in self.state_names}
         return {n: float(getattr(self._st, n)) for n in self.state_names}
 
     def set_state(self, state: Mapping[str, float]) -> None:
         for n in self.state_names:
-            setattr(self._st, n, state[n])
+            v = state[n]
+            setattr(self._st, n, to_raw(v, self.state_frac[n]) if self.fixed else v)
         self._st.ready = True
 
     def state_bytes(self) -> bytes:

@@ -33,7 +33,7 @@ STRICT = ["-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Wconversion", "-Wshado
 def drops(tmp_path_factory, params):
     base = tmp_path_factory.mktemp("drops")
     out = {}
-    for numeric in ("float32", "float64"):
+    for numeric in ("float32", "float64", "fixed"):
         files = render_drop(drop_context(params, numeric))
         write_drop(files, base / numeric)
         out[numeric] = base / numeric
@@ -47,28 +47,32 @@ def mods(drops, tmp_path_factory):
 
 
 # -- the drop as files ----------------------------------------------------------------------
-def test_committed_drop_has_no_drift(drops):
-    """generated/float32 is what `asmcgen generate` makes from the default parameters."""
-    committed = ROOT / "generated" / "float32"
-    new = sorted(p.name for p in drops["float32"].iterdir())
+@pytest.mark.parametrize("numeric", ["float32", "fixed"])
+def test_committed_drop_has_no_drift(drops, numeric):
+    """generated/<numeric> is what `asmcgen generate` makes from the default parameters."""
+    committed = ROOT / "generated" / numeric
+    new = sorted(p.name for p in drops[numeric].iterdir())
     assert sorted(p.name for p in committed.iterdir()) == new
     for name in new:
-        assert (committed / name).read_bytes() == (drops["float32"] / name).read_bytes(), name
+        assert (committed / name).read_bytes() == (drops[numeric] / name).read_bytes(), name
 
 
 def test_byte_identical_across_hash_seeds(tmp_path):
     outs = []
     for seed in ("0", "12345"):
-        out = tmp_path / f"seed{seed}"
-        env = {**os.environ, "PYTHONHASHSEED": seed}
-        subprocess.run([sys.executable, "-m", "codegen", "generate", "--numeric", "float64",
-                        "--controller", "asmc_dob", "--out", str(out)], check=True, env=env,
-                       capture_output=True)
-        outs.append({p.name: p.read_bytes() for p in out.iterdir()})
+        files = {}
+        for numeric in ("float64", "fixed"):
+            out = tmp_path / f"seed{seed}-{numeric}"
+            env = {**os.environ, "PYTHONHASHSEED": seed}
+            subprocess.run([sys.executable, "-m", "codegen", "generate", "--numeric", numeric,
+                            "--controller", "asmc_dob", "--out", str(out)], check=True, env=env,
+                           capture_output=True)
+            files.update({f"{numeric}/{p.name}": p.read_bytes() for p in out.iterdir()})
+        outs.append(files)
     assert outs[0] == outs[1]
 
 
-@pytest.mark.parametrize("numeric", ["float32", "float64"])
+@pytest.mark.parametrize("numeric", ["float32", "float64", "fixed"])
 def test_drop_rules(drops, numeric):
     d = drops[numeric]
     man = json.loads((d / "manifest.json").read_text())
@@ -81,7 +85,10 @@ def test_drop_rules(drops, numeric):
         code = re.sub(r"/\*.*?\*/", "", text, flags=re.S)
         for inc in re.findall(r"#include\s+(\S+)", code):
             assert inc in allowed or inc in local, f"{f.name}: {inc}"
-        for bad in ("malloc", "free(", "printf", "alloca", "double" if numeric == "float32" else "@"):
+        no_float = {"float32": ("double",), "float64": (), "fixed": ("double", "float")}[numeric]
+        if numeric == "fixed" and f.name.endswith(".h") and f.name not in ("asmcgen_fixed.h",):
+            no_float = ()  # controller headers carry the TO_RAW/FROM_RAW test macros
+        for bad in ("malloc", "free(", "printf", "alloca", *no_float):
             assert bad not in code, f"{f.name}: {bad}"
         if numeric == "float32":
             # every floating literal carries f
@@ -98,7 +105,7 @@ def test_drop_rules(drops, numeric):
 
 
 @pytest.mark.parametrize("compiler", ["gcc", "clang"])
-@pytest.mark.parametrize("numeric", ["float32", "float64"])
+@pytest.mark.parametrize("numeric", ["float32", "float64", "fixed"])
 def test_compiles_without_warnings(drops, tmp_path, compiler, numeric):
     if shutil.which(compiler) is None:
         pytest.skip(f"{compiler} not installed")

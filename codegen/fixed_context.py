@@ -1,0 +1,113 @@
+"""Render context of a fixed-point controller: the integer program as C statements (plain data)."""
+from __future__ import annotations
+
+import re
+from typing import Any
+
+from codegen.c_context import check_identifier
+from codegen.fixed_point import FixedProgram, Node, format_name
+
+
+def _ref(n: Node) -> str:
+    return n.id  # states are st->x, parameters p->x, everything else a local
+
+
+def _aligned32(n: Node, frac: int) -> str:
+    """Node value at a coarser or equal frac, as an int32 expression."""
+    if n.frac == frac:
+        return _ref(n)
+    return f"(int32_t)asmcgen_rsr64((int64_t){_ref(n)}, {n.frac - frac})"
+
+
+def _align64(expr: str, f_from: int, f_to: int) -> str:
+    if f_from > f_to:
+        return f"asmcgen_rsr64({expr}, {f_from - f_to})"
+    if f_from < f_to:
+        return f"asmcgen_lsl64({expr}, {f_to - f_from})"
+    return expr
+
+
+def _statement(n: Node, by_id: dict[str, Node]) -> str:
+    g = by_id.__getitem__
+    if n.op == "param":  # a constant of the law (not a named parameter)
+        return f"const int32_t {n.id} = {n.raw};"
+    if n.op == "sum":
+        parts = []
+        for sign, a, b in n.terms:
+            if b is None:
+                expr, f = f"(int64_t){_ref(g(a))}", g(a).frac
+            else:
+                expr, f = f"(int64_t){_ref(g(a))} * {_ref(g(b))}", g(a).frac + g(b).frac
+            parts.append(("-" if sign < 0 else "+", _align64(expr, f, n.acc_frac)))
+        acc = " ".join(f"{s} {e}" for s, e in parts)
+        acc = acc[2:] if acc.startswith("+ ") else acc
+        return f"const int32_t {n.id} = asmcgen_sat32({_align64('(' + acc + ')', n.acc_frac, n.frac)});"
+    if n.op == "convert":
+        a = g(n.args[0])
+        if a.frac > n.frac:
+            return f"const int32_t {n.id} = asmcgen_sat32(asmcgen_rsr64((int64_t){_ref(a)}, {a.frac - n.frac}));"
+        return f"const int32_t {n.id} = asmcgen_lsl_sat32({_ref(a)}, {n.frac - a.frac});"
+    if n.op in ("min", "max"):
+        a, b = (g(x) for x in n.args)
+        return f"const int32_t {n.id} = asmcgen_{n.op}_i32({_aligned32(a, n.frac)}, {_aligned32(b, n.frac)});"
+    if n.op == "abs":
+        return f"const int32_t {n.id} = asmcgen_abs_sat32({_ref(g(n.args[0]))});"
+    if n.op == "sgn":
+        return f"const int32_t {n.id} = asmcgen_sgn_i32({_ref(g(n.args[0]))});"
+    if n.op == "gt":
+        a, b = (g(x) for x in n.args)
+        return f"const bool {n.id} = {_aligned32(a, n.acc_frac)} > {_aligned32(b, n.acc_frac)};"
+    if n.op == "select":
+        c, a, b = (g(x) for x in n.args)
+        return (f"const int32_t {n.id} = {_ref(c)} ? {_aligned32(a, n.frac)} : "
+                f"{_aligned32(b, n.frac)};")
+    raise ValueError(f"no C for operation {n.op}")
+
+
+def fixed_controller_context(prog: FixedProgram, doc: str, method: str,
+                             sample_time_s: float) -> dict[str, Any]:
+    name = check_identifier(prog.name, "controller name")
+    step_ids = {n.id: n for n in prog.step}
+    reset_ids = {n.id: n for n in prog.reset}
+    statements = [_statement(n, step_ids) for n in prog.step
+                  if n.op not in ("input", "state") and not (n.op == "param" and n.name)]
+    reset_statements = [_statement(n, reset_ids) for n in prog.reset
+                        if n.op not in ("input", "state") and not (n.op == "param" and n.name)]
+    used_params = {n.name for n in (*prog.step, *prog.reset) if n.op == "param" and n.name}
+
+    def field(d, extra=None):
+        out = {"name": check_identifier(d["name"], "field"), "unit": d["unit"], "doc": d["doc"],
+               "frac": d["frac"], "format": format_name(d["frac"]),
+               "scale": f"{2.0 ** d['frac']:.17g}", "upper": d["name"].upper()}
+        out.update(extra or {})
+        return out
+
+    step_text = " ".join(statements + [prog.next_state[s["name"]] for s in prog.states]
+                         + [o["node"] for o in prog.outputs])
+    reset_text = " ".join(reset_statements + list(prog.reset_state.values()))
+
+    def used_in(text):
+        return [i for i in prog.inputs if re.search(rf"\bin_{i['name']}\b", text)]
+
+    return {
+        "name": name, "upper": name.upper(), "doc": doc, "method": method,
+        "ctype": "int32_t", "numeric": "fixed",
+        "inputs": [field(i, {"lo_raw": i["lo_raw"], "hi_raw": i["hi_raw"],
+                             "range": [i["range"].lo, i["range"].hi]}) for i in prog.inputs],
+        "outputs": [field(o, {"node": o["node"]}) for o in prog.outputs],
+        "states": [field(s, {"next": prog.next_state[s["name"]],
+                             "reset": prog.reset_state[s["name"]], "source": s["source"],
+                             "range": [s["range"].lo, s["range"].hi]}) for s in prog.states],
+        "params": [{"name": p["name"], "frac": p["frac"], "raw": p["raw"], "value": p["value"],
+                    "format": format_name(p["frac"]), "error": p["error"]}
+                   for p in prog.params if p["name"] in used_params],
+        "statements": statements,
+        "reset_statements": reset_statements,
+        "reset_inputs": used_in(reset_text),
+        "step_inputs": used_in(step_text),
+        "reset_uses_params": "p->" in reset_text,
+        "flag": prog.flag,
+        "sample_time_s": sample_time_s,
+        "sample_time_literal": f"{sample_time_s!r}",
+        "margin_pct": prog.margin * 100,
+    }

@@ -1,0 +1,61 @@
+"""The fixed-point design of one controller from a parameter file: declared input ranges,
+simulated envelope, integer program. Cached per parameter hash."""
+from __future__ import annotations
+
+import math
+
+import sympy as sp
+
+from codegen.derive_control import derive_controller, param_values
+from codegen.envelope import simulated_envelope
+from codegen.fixed_point import (FixedProgram, Interval, build_program, check_increments,
+                                 explain_text)
+from codegen.params import Params
+
+
+def input_ranges(params: Params) -> dict[str, Interval]:
+    f = params.section("fixed")
+    return {
+        "theta": Interval(f["theta_min_rad"], f["theta_max_rad"]),
+        "omega": Interval(-f["omega_max_rad_s"], f["omega_max_rad_s"]),
+        "force_ref": Interval(0.0, f["force_ref_max_n"]),
+        "force": Interval(f["force_min_n"], f["force_max_n"]),
+    }
+
+
+_CACHE: dict[tuple[str, str], FixedProgram] = {}
+
+
+def fixed_program(params: Params, name: str) -> FixedProgram:
+    key = (params.sha256(), name)
+    if key not in _CACHE:
+        system = derive_controller(name, params["controller.discretisation"],
+                                   params["controller.sample_time_s"])
+        _CACHE[key] = build_program(system, param_values(name, params), input_ranges(params),
+                                    simulated_envelope(params, name),
+                                    params["fixed.margin_pct"] / 100.0)
+    return _CACHE[key]
+
+
+def meaningful_increments(params: Params, name: str) -> dict[str, float]:
+    """Smallest per-step change of each accumulating state that the law must not lose: one
+    encoder count of error integrated over one sample (ie, xi), the adaptation at its slowest
+    (k: Ts*min(eta, a*eps)), the observer's response to one count of speed (z)."""
+    ts = params["controller.sample_time_s"]
+    q = 2.0 * math.pi / params["sensors.encoder_counts_per_rev"]
+    values = param_values(name, params)
+    system = derive_controller(name, params["controller.discretisation"], ts)
+    known = {**values, **system.coefficient_values(values)}
+    inc = {"ie": ts * q, "xi": ts * values.get("ki", 0.0) * q}
+    if name == "asmc_dob":
+        inc["k"] = ts * min(values["adapt_eta"], values["adapt_rate"] * values["adapt_eps"])
+        z_next = dict((s.name, e) for s, e in system.step)["z_next"]
+        c_omega = z_next.coeff(sp.Symbol("omega", real=True))
+        inc["z"] = abs(float(c_omega.subs({sp.Symbol(k, real=True): v for k, v in known.items()}))) * q / ts
+    states = {s.name for s in system.states}
+    return {k: v for k, v in inc.items() if k in states and v > 0}
+
+
+def explain(params: Params, name: str) -> str:
+    prog = fixed_program(params, name)
+    return explain_text(prog, check_increments(prog, meaningful_increments(params, name)))

@@ -1,0 +1,292 @@
+"""Fixed-point drop: format analysis, the bit-exact Python model against the C, closed loop
+against float64, error bounds, sanitizers and the absence of floating-point helpers."""
+import math
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from codegen.cli import main
+from codegen.envelope import simulated_envelope
+from codegen.fixed_design import fixed_program, meaningful_increments
+from codegen.fixed_point import INT32_MAX, INT32_MIN, Interval, check_increments, frac_for
+from codegen.vectors import _random_case, fixed_random_case
+from firmware_sim.cbuild import CController, build
+from firmware_sim.closed_loop import simulate
+from firmware_sim.fixed_model import STATUS_INPUT_RANGE, FixedModel, align, rshift_round, sat32
+from firmware_sim.metrics import trace_metrics
+from firmware_sim.physics import axis_constants
+from firmware_sim.reference import make_controller
+
+CONTROLLERS = ("pid", "smc", "asmc_dob")
+
+
+@pytest.fixture(scope="module")
+def fixed_drop(tmp_path_factory, params):
+    from codegen.generate import drop_context, render_drop, write_drop
+
+    out = tmp_path_factory.mktemp("fixed") / "drop"
+    write_drop(render_drop(drop_context(params, "fixed")), out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def fixed_mod(fixed_drop, tmp_path_factory):
+    return build(fixed_drop, cache=tmp_path_factory.mktemp("cffi-fixed"))
+
+
+# -- formats ---------------------------------------------------------------------------------
+def test_frac_for_holds_range_with_margin():
+    for mag in (1e-9, 0.01, 1.0, 7.9, 300.0, 1e6):
+        f = frac_for(mag, 0.25)
+        assert mag * 1.25 * 2**f <= INT32_MAX
+        assert f == 62 or mag * 1.25 * 2 ** (f + 1) > INT32_MAX  # the most bits that fit
+
+
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_ranges_contain_the_simulated_envelope(params, name):
+    prog = fixed_program(params, name)
+    env = simulated_envelope(params, name)
+    for s in prog.states:
+        e = env[s["name"]]
+        assert s["range"].lo <= e.lo and e.hi <= s["range"].hi, s["name"]
+        # the format holds the range with the margin
+        assert max(abs(s["range"].lo), abs(s["range"].hi)) * 1.25 * 2 ** s["frac"] <= INT32_MAX
+    for o in prog.outputs:
+        e = env[f"y_{o['name']}"]
+        assert o["range"].lo <= e.lo and e.hi <= o["range"].hi, o["name"]
+
+
+def test_range_sources(params):
+    src = {s["name"]: s["source"] for s in fixed_program(params, "asmc_dob").states}
+    assert src["k"] == "clamp"
+    assert src["pf_pos"] == src["pf_vel"] == src["pf_acc"] == src["z"] == "bounded-input bound"
+    assert src["ie"].startswith("simulated envelope")
+    # the prefilter's bound covers every set-point in the declared range and every reset angle
+    r = {s["name"]: s["range"] for s in fixed_program(params, "asmc_dob").states}
+    assert r["pf_pos"].hi >= params["fixed.force_ref_max_n"] / axis_constants(params).force_per_rad_n
+    assert r["pf_pos"].lo <= params["fixed.theta_min_rad"]
+    assert r["pf_vel"].hi >= params["fixed.omega_max_rad_s"]
+
+
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_accumulators_do_not_underflow(params, name):
+    prog = fixed_program(params, name)
+    rows = check_increments(prog, meaningful_increments(params, name))
+    assert {r["state"] for r in rows} >= ({"ie"} if name != "pid" else {"xi"})
+    assert all(r["ratio"] >= 16 for r in rows)
+    with pytest.raises(ValueError, match="below"):
+        check_increments(prog, {rows[0]["state"]: rows[0]["lsb"]})
+
+
+def test_explain_table(capsys, tmp_path):
+    assert main(["generate", "--numeric", "fixed", "--explain", "--controller", "asmc_dob",
+                 "--out", str(tmp_path / "d")]) == 0
+    out = capsys.readouterr().out
+    for word in ("state.ie", "out.torque", "Q", "resolution", "worst error", "switch",
+                 "accumulator k"):
+        assert word in out
+    assert main(["generate", "--explain", "--out", str(tmp_path / "e")]) == 2
+
+
+# -- operation semantics ---------------------------------------------------------------------
+def test_rounding_and_saturation_semantics():
+    assert rshift_round(5, 1) == 3 and rshift_round(-5, 1) == -2  # ties toward +inf
+    assert rshift_round(-6, 2) == -1 and rshift_round(6, 2) == 2
+    for x in range(-40, 41):
+        for s in (1, 2, 3):
+            assert rshift_round(x, s) == math.floor(x / 2**s + 0.5)
+    assert sat32(2**40) == INT32_MAX and sat32(-(2**40)) == INT32_MIN
+    assert align(3, 2, 5) == 24
+
+
+# -- the C against the Python model, bit for bit ---------------------------------------------
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_c_equals_python_model_on_random_raw_steps(params, fixed_mod, name):
+    """10,000 one-step cases over the declared ranges, outside them and at extreme bit
+    patterns: outputs, status and next state identical."""
+    prog = fixed_program(params, name)
+    model, c = FixedModel(prog), CController(fixed_mod, name)
+    rng = np.random.default_rng(11)
+    out_of_range = 0
+    for _ in range(10_000):
+        inputs, state = fixed_random_case(rng, prog)
+        model.state, model.ready = dict(state), True
+        c.set_raw_state(state)
+        a, b = model.step_raw(inputs), c.step_raw(inputs)
+        assert a == b, (inputs, state)
+        assert model.state == c.raw_state()
+        out_of_range += bool(a[1] & STATUS_INPUT_RANGE)
+    assert out_of_range > 500  # the clamping path was exercised
+
+
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_c_equals_python_model_in_closed_loop(params, fixed_mod, name):
+    a = simulate(params, "paper-step", name, make=lambda n, p: FixedModel(fixed_program(p, n)))
+    b = simulate(params, "paper-step", name, make=lambda n, p: CController(fixed_mod, n))
+    assert np.array_equal(a.torque, b.torque)
+    assert np.array_equal(a.force, b.force)
+
+
+def test_fixed_selftest_passes(fixed_mod):
+    dev = fixed_mod.ffi.new("int32_t *")
+    assert fixed_mod.lib.asmcgen_selftest(dev) == 0
+    assert dev[0] == 0
+
+
+def test_out_of_range_inputs_saturate_and_flag(params, fixed_mod):
+    c = CController(fixed_mod, "asmc_dob")
+    c.reset(0.0, 0.0, 0.0, 0.0)
+    out = c.step(100.0, 0.0, 300.0, 0.0)  # theta far beyond its declared range
+    assert out.status & STATUS_INPUT_RANGE
+    assert abs(out.torque) <= params["drive.torque_limit_nm"]
+    c.reset(0.0, 0.0, 0.0, 0.0)
+    assert not c.step(0.0, 0.0, 300.0, 0.0).status & STATUS_INPUT_RANGE
+
+
+# -- fixed point against float64 -------------------------------------------------------------
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_closed_loop_against_float64(params, name):
+    """paper-step: force within 0.1 N of the float64 trajectory after settling; steady-state
+    error metrics within 5 %, or within one encoder count of force where the metric itself is
+    at that resolution floor (0.012 N: the steady state dithers between counts)."""
+    fx = simulate(params, "paper-step", name, make=lambda n, p: FixedModel(fixed_program(p, n)))
+    fl = simulate(params, "paper-step", name)
+    ss = fx.t >= fx.settle_start_s
+    assert np.max(np.abs(fx.force - fl.force)[ss]) <= 0.1
+    q_force = 2 * math.pi / params["sensors.encoder_counts_per_rev"] * axis_constants(params).force_per_rad_n
+    mx, mf = trace_metrics(fx), trace_metrics(fl)
+    for key in ("ss_rms_error_n", "ss_mean_error_n"):
+        assert abs(mx[key] - mf[key]) <= max(0.05 * abs(mf[key]), q_force), key
+    # The peak of a chattering signal is its largest excursion, which moves by more than a
+    # count whenever a switching decision differs (SMC: 0.040 N float64, 0.027 N fixed). What
+    # must hold is that fixed point does not make it worse.
+    assert mx["ss_peak_error_n"] <= mf["ss_peak_error_n"] + max(0.05 * mf["ss_peak_error_n"], q_force)
+    assert mx["settling_time_s"] == pytest.approx(mf["settling_time_s"], abs=0.005)
+
+
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_per_step_error_within_printed_bound(params, name):
+    """One step from the same state (the fixed state is the quantised float state), inputs
+    inside their declared ranges, no switching quantity within its error bound: every output
+    and next state within the worst-case error the tool prints."""
+    prog = fixed_program(params, name)
+    fm, ref = FixedModel(prog), make_controller(name, params)
+    out_bound = {o["name"]: o["error"] for o in prog.outputs}
+    state_bound = {s["name"]: prog.node(prog.next_state[s["name"]]).err for s in prog.states}
+    rng = np.random.default_rng(3)
+    kpr = axis_constants(params).force_per_rad_n
+    fxr = params.section("fixed")
+    checked = 0
+    while checked < 3000:
+        inputs, full = _random_case(rng, kpr)
+        inputs["theta"] = min(max(inputs["theta"], fxr["theta_min_rad"]), fxr["theta_max_rad"])
+        inputs["force_ref"] = min(inputs["force_ref"], fxr["force_ref_max_n"])
+        state = {s["name"]: full[s["name"]] for s in prog.states}
+        fm.set_state(state)
+        ref.set_state(state)
+        a, b = fm.step(**inputs), ref.step(**inputs)
+        if fm.near_switch:
+            continue
+        checked += 1
+        for k, bound in out_bound.items():
+            assert abs(getattr(a, k) - getattr(b, k)) <= bound * (1 + 1e-9), k
+        sa, sb = fm.get_state(), ref.get_state()
+        for k, bound in state_bound.items():
+            assert abs(sa[k] - sb[k]) <= bound * (1 + 1e-9), k
+
+
+# -- undefined behaviour and target symbols --------------------------------------------------
+SANITIZE_DRIVER = r"""
+#include <stdint.h>
+#include <stdio.h>
+#include "asmc_dob.h"
+#include "pid.h"
+#include "smc.h"
+
+static const int32_t pats[] = {INT32_MIN, INT32_MAX, 0, -1, 1, 0x55555555, (int32_t)0xAAAAAAAAu,
+                               0x7FFF0000, (int32_t)0x80008000u, 12345678, -87654321};
+#define NP (sizeof pats / sizeof pats[0])
+
+#define FUZZ(NAME)                                                                   \
+    do {                                                                             \
+        NAME##_state_t st; NAME##_input_t in; NAME##_output_t out;                   \
+        NAME##_init(&st, &NAME##_params_default);                                    \
+        for (unsigned i = 0; i < 20000u; ++i) {                                      \
+            in.theta = pats[i % NP]; in.omega = pats[(i / NP) % NP];                 \
+            in.force_ref = pats[(i / (NP * NP)) % NP]; in.force = pats[(i * 7u) % NP];\
+            if (i % 97u == 0u) { NAME##_reset(&st, &in); }                           \
+            NAME##_step(&st, &in, &out);                                             \
+            sum += out.torque;                                                       \
+        }                                                                            \
+    } while (0)
+
+int main(void)
+{
+    int64_t sum = 0;
+    FUZZ(pid);
+    FUZZ(smc);
+    FUZZ(asmc_dob);
+    printf("%lld\n", (long long)sum);
+    return 0;
+}
+"""
+
+
+def test_sanitizers_on_extreme_bit_patterns(fixed_drop, tmp_path):
+    """Host build with -fsanitize=undefined,address, inputs and (through the fixed states the
+    steps leave behind) states driven with INT32_MIN, INT32_MAX and alternating patterns."""
+    if shutil.which("gcc") is None:
+        pytest.skip("gcc not installed")
+    drv = tmp_path / "driver.c"
+    drv.write_text(SANITIZE_DRIVER)
+    exe = tmp_path / "fuzz"
+    srcs = [str(fixed_drop / f"{n}.c") for n in CONTROLLERS]
+    subprocess.run(["gcc", "-std=c99", "-O1", "-g", "-fsanitize=undefined,address",
+                    "-fno-sanitize-recover=all", "-I", str(fixed_drop), str(drv), *srcs,
+                    "-o", str(exe)], check=True, capture_output=True, text=True)
+    proc = subprocess.run([str(exe)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert "runtime error" not in proc.stderr and "AddressSanitizer" not in proc.stderr
+
+
+@pytest.mark.parametrize("cpu", ["cortex-m0plus", "cortex-m3"])
+def test_no_float_or_division_helpers_on_fpu_less_cores(fixed_drop, tmp_path, cpu):
+    gcc = shutil.which("arm-none-eabi-gcc")
+    if gcc is None:
+        pytest.skip("arm-none-eabi-gcc not installed (CI installs gcc-arm-none-eabi)")
+    for name in CONTROLLERS:
+        obj = tmp_path / f"{name}.o"
+        subprocess.run([gcc, f"-mcpu={cpu}", "-mthumb", "-O2", "-std=c99", "-Wall", "-Wextra",
+                        "-Wpedantic", "-Wconversion", "-Wshadow", "-Wdouble-promotion", "-Werror",
+                        "-c", str(fixed_drop / f"{name}.c"), "-o", str(obj)], check=True)
+        undefined = subprocess.run(["arm-none-eabi-nm", "-u", str(obj)], check=True,
+                                   capture_output=True, text=True).stdout.split()
+        bad = [s for s in undefined if s.startswith(("__aeabi_f", "__aeabi_d")) or "div" in s]
+        assert bad == [], (name, bad)
+
+
+def test_simulate_impl_fixed(tmp_path):
+    assert main(["simulate", "--impl", "fixed", "--controller", "asmc_dob", "--out", "",
+                 "--json", str(tmp_path / "m.json")]) == 0
+    import json
+
+    doc = json.loads((tmp_path / "m.json").read_text())
+    assert doc["impl"] == "fixed"
+    assert doc["controllers"]["asmc_dob"]["ss_rms_error_n"] < 0.1
+
+
+def test_manifest_frac_bits(fixed_drop, params):
+    import json
+
+    man = json.loads((fixed_drop / "manifest.json").read_text())
+    assert man["numeric"] == "fixed"
+    prog = fixed_program(params, "asmc_dob")
+    a = man["controllers"]["asmc_dob"]
+    assert [f["frac_bits"] for f in a["inputs"]] == [i["frac"] for i in prog.inputs]
+    assert [f["frac_bits"] for f in a["outputs"][:-1]] == [o["frac"] for o in prog.outputs]
+    assert all(f["ctype"] == "int32_t" for f in a["inputs"] + a["outputs"][:-1])
+    header = (fixed_drop / "asmc_dob.h").read_text()
+    assert f"#define ASMC_DOB_THETA_FRAC_BITS {prog.inputs[0]['frac']}" in header
