@@ -189,6 +189,40 @@ def cmd_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- bench ----------------------------------------------------------------------------------
+def cmd_bench(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from firmware_sim import bench
+    from firmware_sim.pil import toolchain
+
+    params = _load(args)
+    doc: dict = {"parameters_sha256": params.sha256()}
+    if not args.host_only:
+        if toolchain() is None:
+            raise UserError("arm-none-eabi-gcc not found: apt-get install gcc-arm-none-eabi "
+                            "(or use --host-only)")
+        with tempfile.TemporaryDirectory(prefix="asmcgen-bench-") as tmp:
+            drops = bench.generate_drops(params, Path(tmp))
+            rows = bench.target_costs(params, drops, Path(tmp), _controllers(args.controller))
+        doc["targets"] = rows
+        print(bench.table_text(rows))
+        if args.cost_md:
+            _atomic_write(Path(args.cost_md),
+                          bench.cost_markdown(rows, params["controller.sample_time_s"]).encode())
+            print(f"cost table: {args.cost_md}")
+    if not args.targets_only:
+        host = bench.host_throughput(params)
+        doc["host"] = host
+        print()
+        for k, v in host.items():
+            print(f"{k:<34}{v:>14.1f}")
+    if args.json:
+        _atomic_write(Path(args.json), (json.dumps(doc, indent=2) + "\n").encode())
+        print(f"json: {args.json}")
+    return 0
+
+
 # -- derive ---------------------------------------------------------------------------------
 def cmd_derive(args: argparse.Namespace) -> int:
     params = _load(args)
@@ -233,6 +267,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="output folder (default: generated/<numeric>); an existing folder is "
                         "replaced only if it holds an asmcgen drop")
     g.set_defaults(func=cmd_generate)
+
+    b = sub.add_parser("bench", help="cost on Cortex-M targets (emulated) and host throughput")
+    _add_config_args(b)
+    b.add_argument("--controller", choices=CONTROLLER_CHOICES, default="all")
+    b.add_argument("--json", metavar="FILE", default="results/bench.json",
+                   help="write the figures here (default: results/bench.json; '' for none)")
+    b.add_argument("--cost-md", metavar="FILE",
+                   help="also write the target table as Markdown (generated/COST.md is the "
+                        "committed one)")
+    b.add_argument("--targets-only", action="store_true", help="skip the host throughput")
+    b.add_argument("--host-only", action="store_true", help="skip the cross builds")
+    b.set_defaults(func=cmd_bench)
 
     d = sub.add_parser("derive", help="print the continuous and discrete equations")
     _add_config_args(d)

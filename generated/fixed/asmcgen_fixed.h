@@ -9,7 +9,8 @@
 /*
  * A signal is an int32_t with a binary point: value = raw / 2^frac. Products are formed in
  * int64_t. Every helper is defined for every argument bit pattern it can receive from the
- * generated code: no signed overflow, no shift of a negative value, no division.
+ * generated code: no signed overflow, no left shift of a negative value (left shifts are
+ * multiplications), no division.
  * Rounding is to nearest, ties toward +infinity: floor(x / 2^s + 1/2).
  */
 #ifndef ASMCGEN_FIXED_H
@@ -25,17 +26,18 @@ static inline int32_t asmcgen_sat32(int64_t x)
     return (x > INT32_MAX) ? INT32_MAX : ((x < INT32_MIN) ? INT32_MIN : (int32_t)x);
 }
 
+/* The rounding shift below relies on >> of a negative value being an arithmetic shift: C99
+ * leaves that implementation-defined (not undefined); GCC, Clang, IAR and Arm Compiler define
+ * it as arithmetic. This line refuses to compile anywhere it is not. */
+typedef char asmcgen_requires_arithmetic_shift[((-8 >> 1) == -4) ? 1 : -1];
+
 /** Round-to-nearest right shift: floor(x / 2^s + 1/2), 1 <= s <= 62.
  *  Scaling and overflow: requires |x| < 2^62 (the generator sizes every accumulator so that
- *  this holds for any int32 operands); the result is |x| / 2^s rounded. Works on
- *  non-negative values only, so no negative value is ever shifted. */
+ *  this holds for any int32 operands), so x + 2^(s-1) cannot overflow; the result is x / 2^s
+ *  rounded to nearest, ties toward +infinity. */
 static inline int64_t asmcgen_rsr64(int64_t x, unsigned s)
 {
-    const int64_t y = x + ((int64_t)1 << (s - 1u));
-    if (y >= 0) {
-        return y >> s;
-    }
-    return -((-y + (((int64_t)1 << s) - 1)) >> s);
+    return (x + ((int64_t)1 << (s - 1u))) >> s;
 }
 
 /** Exact left shift as a multiplication: x * 2^s, 0 <= s <= 62.

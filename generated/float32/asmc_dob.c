@@ -100,7 +100,7 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
         asmc_dob_fault(out, ASMCGEN_STATUS_NOT_READY);
         return;
     }
-    if (!(asmc_dob_finite(in->theta) && asmc_dob_finite(in->omega) && asmc_dob_finite(in->force_ref) && asmc_dob_finite(in->force))) {
+    if (!asmc_dob_finite((in->theta - in->theta) + (in->omega - in->omega) + (in->force_ref - in->force_ref) + (in->force - in->force))) {
         asmc_dob_fault(out, ASMCGEN_STATUS_INPUT_FAULT);
         return;
     }
@@ -122,18 +122,20 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
     const float ie_next = ((y_saturated) ? (st->ie) : (p->Ts*w0 + st->ie));
     const float z_next = p->c18*st->z + p->c19*y_torque + p->c20*in->omega;
     const float k_next = ((y_saturated) ? (st->k) : (asmc_dob_min(p->gain_max, asmc_dob_max(p->adapt_eta, p->Ts*((p->adapt_eta < st->k) ? (p->adapt_rate*w3*asmc_dob_sgn(-p->adapt_eps + w3)) : (p->adapt_eta)) + st->k))));
-    if (!(asmc_dob_finite(y_torque) &&
-asmc_dob_finite(y_theta_d) &&
-asmc_dob_finite(y_error) &&
-asmc_dob_finite(y_s) &&
-asmc_dob_finite(y_k) &&
-asmc_dob_finite(y_td_hat) &&
-asmc_dob_finite(pf_pos_next) &&
-asmc_dob_finite(pf_vel_next) &&
-asmc_dob_finite(pf_acc_next) &&
-asmc_dob_finite(ie_next) &&
-asmc_dob_finite(z_next) &&
-asmc_dob_finite(k_next))) {
+    /* One test for all results: x - x is 0 for finite x and NaN otherwise, and a sum of zeros
+     * and NaNs is zero only if every term is zero. */
+    if (!asmc_dob_finite((y_torque - y_torque) +
+(y_theta_d - y_theta_d) +
+(y_error - y_error) +
+(y_s - y_s) +
+(y_k - y_k) +
+(y_td_hat - y_td_hat) +
+(pf_pos_next - pf_pos_next) +
+(pf_vel_next - pf_vel_next) +
+(pf_acc_next - pf_acc_next) +
+(ie_next - ie_next) +
+(z_next - z_next) +
+(k_next - k_next))) {
         asmc_dob_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
         return;
     }

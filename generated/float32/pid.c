@@ -76,7 +76,7 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
         pid_fault(out, ASMCGEN_STATUS_NOT_READY);
         return;
     }
-    if (!(pid_finite(in->theta) && pid_finite(in->omega) && pid_finite(in->force_ref) && pid_finite(in->force))) {
+    if (!pid_finite((in->theta - in->theta) + (in->omega - in->omega) + (in->force_ref - in->force_ref) + (in->force - in->force))) {
         pid_fault(out, ASMCGEN_STATUS_INPUT_FAULT);
         return;
     }
@@ -91,13 +91,15 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     const float pf_vel_next = p->c4*st->pf_vel + p->c5*st->pf_acc - p->c6*st->pf_pos + p->c7*in->force_ref;
     const float pf_acc_next = -p->c10*st->pf_pos + p->c11*in->force_ref + p->c8*st->pf_acc - p->c9*st->pf_vel;
     const float xi_next = ((y_saturated) ? (st->xi) : (p->c12*w0 + st->xi));
-    if (!(pid_finite(y_torque) &&
-pid_finite(y_theta_d) &&
-pid_finite(y_error) &&
-pid_finite(pf_pos_next) &&
-pid_finite(pf_vel_next) &&
-pid_finite(pf_acc_next) &&
-pid_finite(xi_next))) {
+    /* One test for all results: x - x is 0 for finite x and NaN otherwise, and a sum of zeros
+     * and NaNs is zero only if every term is zero. */
+    if (!pid_finite((y_torque - y_torque) +
+(y_theta_d - y_theta_d) +
+(y_error - y_error) +
+(pf_pos_next - pf_pos_next) +
+(pf_vel_next - pf_vel_next) +
+(pf_acc_next - pf_acc_next) +
+(xi_next - xi_next))) {
         pid_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
         return;
     }

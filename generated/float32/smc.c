@@ -84,7 +84,7 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
         smc_fault(out, ASMCGEN_STATUS_NOT_READY);
         return;
     }
-    if (!(smc_finite(in->theta) && smc_finite(in->omega) && smc_finite(in->force_ref) && smc_finite(in->force))) {
+    if (!smc_finite((in->theta - in->theta) + (in->omega - in->omega) + (in->force_ref - in->force_ref) + (in->force - in->force))) {
         smc_fault(out, ASMCGEN_STATUS_INPUT_FAULT);
         return;
     }
@@ -101,14 +101,16 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
     const float pf_vel_next = p->c10*st->pf_acc - p->c11*st->pf_pos + p->c12*in->force_ref + p->c9*st->pf_vel;
     const float pf_acc_next = p->c13*st->pf_acc - p->c14*st->pf_vel - p->c15*st->pf_pos + p->c16*in->force_ref;
     const float ie_next = ((y_saturated) ? (st->ie) : (p->Ts*w0 + st->ie));
-    if (!(smc_finite(y_torque) &&
-smc_finite(y_theta_d) &&
-smc_finite(y_error) &&
-smc_finite(y_s) &&
-smc_finite(pf_pos_next) &&
-smc_finite(pf_vel_next) &&
-smc_finite(pf_acc_next) &&
-smc_finite(ie_next))) {
+    /* One test for all results: x - x is 0 for finite x and NaN otherwise, and a sum of zeros
+     * and NaNs is zero only if every term is zero. */
+    if (!smc_finite((y_torque - y_torque) +
+(y_theta_d - y_theta_d) +
+(y_error - y_error) +
+(y_s - y_s) +
+(pf_pos_next - pf_pos_next) +
+(pf_vel_next - pf_vel_next) +
+(pf_acc_next - pf_acc_next) +
+(ie_next - ie_next))) {
         smc_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
         return;
     }

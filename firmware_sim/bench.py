@@ -1,0 +1,155 @@
+"""Cost of the drops on their targets, and host simulation throughput: ``asmcgen bench``.
+
+Target figures (deterministic for a given toolchain): for each core, numeric type and
+optimisation level, instructions per ``step`` (mean and worst over the golden vectors, counted
+on the emulated core), ROM (.text + .rodata of the controller's object), RAM (.data + .bss +
+the state struct), stack of ``step`` (static, from -fstack-usage, and the deepest measured in
+the emulator) and the CPU load at the sample time for a stated clock.
+
+Host figures (this machine): closed-loop controller steps per second with the Python
+reference, the generated C through cffi (software in the loop), and plant and controller both
+in C.
+"""
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+from codegen.params import Params
+
+CONTROLLERS = ("pid", "smc", "asmc_dob")
+
+
+def vector_cases(params: Params, name: str, numeric: str) -> list[dict[str, list]]:
+    """The drop's golden cases as raw struct values (state, inputs)."""
+    if numeric == "fixed":
+        from codegen.fixed_design import fixed_program
+        from codegen.vectors import fixed_golden_cases
+
+        prog = fixed_program(params, name)
+        return [{"state": [c["state"][s["name"]] for s in prog.states],
+                 "inputs": [c["inputs"][i["name"]] for i in prog.inputs]}
+                for c in fixed_golden_cases(params, name, prog)]
+    from codegen.vectors import golden_cases
+
+    cases, _ = golden_cases(params, name, numeric)
+    return [{"state": list(c.state.values()),
+             "inputs": [c.inputs[k] for k in ("theta", "omega", "force_ref", "force")]}
+            for c in cases]
+
+
+def target_costs(params: Params, drops: dict[str, Path], work: Path,
+                 controllers: Sequence[str] = CONTROLLERS) -> list[dict[str, Any]]:
+    from firmware_sim.pil import OPT_LEVELS, TARGETS, cross_build, section_sizes, step_cost
+
+    ts = params["controller.sample_time_s"]
+    rows = []
+    cases = {}
+    for tname, target in TARGETS.items():
+        for opt in OPT_LEVELS:
+            build = cross_build(drops[target.numeric], tname, opt, work / f"{tname}{opt}")
+            for name in controllers:
+                key = (target.numeric, name)
+                if key not in cases:
+                    cases[key] = vector_cases(params, name, target.numeric)
+                cost = step_cost(build, name, cases[key])
+                sizes = section_sizes(build.objects[f"{name}.c"])
+                n_state = len(build.manifest["controllers"][name]["state"])
+                state_bytes = 4 * n_state + 8  # parameter pointer, fields, ready (padded)
+                rows.append({
+                    "target": tname, "numeric": target.numeric, "opt": opt, "controller": name,
+                    "instructions_mean": round(cost["mean"], 1),
+                    "instructions_worst": cost["worst"],
+                    "rom_bytes": sizes["text"] + sizes["rodata"],
+                    "ram_bytes": sizes["data"] + sizes["bss"] + state_bytes,
+                    "state_bytes": state_bytes,
+                    "stack_static_bytes": build.stack_usage.get(f"{name}_step"),
+                    "stack_measured_bytes": cost["stack_measured"],
+                    "clock_hz": target.clock_hz,
+                    "cpu_load_pct": round(100.0 * cost["worst"] / (target.clock_hz * ts), 3),
+                })
+    return rows
+
+
+def host_throughput(params: Params, steps_note: int = 0) -> dict[str, float]:
+    """Closed-loop controller steps per second on paper-step for ASMC-DOB."""
+    from firmware_sim.closed_loop import simulate
+
+    out = {}
+    t0 = time.perf_counter()
+    tr = simulate(params, "paper-step", "asmc_dob")
+    out["python_reference_steps_per_s"] = len(tr.t) / (time.perf_counter() - t0)
+
+    from codegen.cli import _c_controllers
+
+    make = _c_controllers(params, "float32", CONTROLLERS)
+    t0 = time.perf_counter()
+    tr = simulate(params, "paper-step", "asmc_dob", make=make)
+    out["cffi_sil_steps_per_s"] = len(tr.t) / (time.perf_counter() - t0)
+
+    from firmware_sim.c_loop import CLoop
+
+    loop = CLoop(params, "float64")
+    loop.run("paper-step", "asmc_dob")  # build and warm up
+    t0 = time.perf_counter()
+    runs = 20
+    for _ in range(runs):
+        res = loop.run("paper-step", "asmc_dob")
+    out["c_loop_steps_per_s"] = runs * len(res["force"]) / (time.perf_counter() - t0)
+    out["c_loop_speedup_vs_python"] = out["c_loop_steps_per_s"] / out["python_reference_steps_per_s"]
+    return out
+
+
+def cost_markdown(rows: list[dict[str, Any]], sample_time_s: float) -> str:
+    lines = [
+        "# Cost on target (measured by `asmcgen bench`)",
+        "",
+        "Instructions per `step` counted on an emulated core (Unicorn) over the golden vectors;",
+        "ROM is .text + .rodata of the controller's object, RAM .data + .bss + the state struct;",
+        f"stack of `step` from -fstack-usage and as measured; CPU load at the {sample_time_s:g} s",
+        "sample time for the stated clock, from the worst case. Built with Debian's",
+        "arm-none-eabi-gcc, `-ffp-contract=off`, the drop's warning flags.",
+        "",
+        "| core | numeric | opt | controller | instr. mean | instr. worst | ROM (B) | RAM (B) | stack static / measured (B) | clock | CPU load |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['target']} | {r['numeric']} | {r['opt']} | {r['controller']} | "
+            f"{r['instructions_mean']:.0f} | {r['instructions_worst']} | {r['rom_bytes']} | "
+            f"{r['ram_bytes']} | {r['stack_static_bytes']} / {r['stack_measured_bytes']} | "
+            f"{r['clock_hz'] / 1e6:g} MHz | {r['cpu_load_pct']:.2f} % |")
+    return "\n".join(lines) + "\n"
+
+
+def table_text(rows: list[dict[str, Any]]) -> str:
+    head = (f"{'core':<14}{'numeric':<9}{'opt':<5}{'controller':<10}{'instr mean':>11}"
+            f"{'worst':>7}{'ROM B':>7}{'RAM B':>7}{'stack B':>9}{'CPU %':>8}")
+    out = [head]
+    for r in rows:
+        out.append(f"{r['target']:<14}{r['numeric']:<9}{r['opt']:<5}{r['controller']:<10}"
+                   f"{r['instructions_mean']:>11.0f}{r['instructions_worst']:>7}"
+                   f"{r['rom_bytes']:>7}{r['ram_bytes']:>7}{r['stack_measured_bytes']:>9}"
+                   f"{r['cpu_load_pct']:>8.2f}")
+    return "\n".join(out)
+
+
+def generate_drops(params: Params, work: Path) -> dict[str, Path]:
+    from codegen.generate import drop_context, render_drop, write_drop
+
+    drops = {}
+    for numeric in ("float32", "fixed"):
+        d = work / f"drop-{numeric}"
+        write_drop(render_drop(drop_context(params, numeric)), d)
+        drops[numeric] = d
+    return drops
+
+
+def run_bench(params: Params, work: Path | None = None) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory(prefix="asmcgen-bench-") as tmp:
+        base = Path(work or tmp)
+        drops = generate_drops(params, base)
+        rows = target_costs(params, drops, base)
+    return {"targets": rows, "host": host_throughput(params)}

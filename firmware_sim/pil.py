@@ -1,0 +1,290 @@
+"""Processor in the loop: cross-compile a drop for Cortex-M and run it on an emulated core.
+
+``cross_build`` compiles the drop's library and self-test sources with Debian's
+``arm-none-eabi-gcc`` (the host build's warning flags, ``-fstack-usage``) and links them into
+an ELF with flash at 0x0 and RAM at 0x20000000; no start-up code is needed because the
+emulator calls the functions directly. ``Emulator`` loads the ELF into Unicorn, calls
+functions through the AAPCS calling convention (pointers in r0-r2, result in r0), counts the
+instructions each call executes and tracks the lowest stack pointer it reaches.
+
+Floating point: the cross build uses ``-ffp-contract=off``, like the host build, so that the
+M4F computes exactly the operations the source writes; GCC's ARM default would fuse a*b + c
+into ``vfma`` (one rounding instead of two), which changes float32 results by up to one ulp
+per fused operation. ``cross_build(..., fp_contract="fast")`` builds that variant; its
+deviation from the host is measured by the tests and stays within the self-test tolerance.
+"""
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import struct
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+from firmware_sim.fixed_model import from_raw, to_raw
+from firmware_sim.reference import Output
+
+WARNINGS = ("-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Wconversion", "-Wshadow",
+            "-Wdouble-promotion", "-Werror")
+
+
+@dataclass(frozen=True)
+class Target:
+    name: str
+    cflags: tuple[str, ...]
+    cpu_model: str  # unicorn.arm_const name
+    clock_hz: float  # for the CPU-load figure
+    numeric: str  # the drop this core runs
+
+
+TARGETS = {
+    "cortex-m4f": Target("cortex-m4f", ("-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard",
+                                        "-mfpu=fpv4-sp-d16"), "UC_CPU_ARM_CORTEX_M4", 168e6,
+                         "float32"),
+    "cortex-m0plus": Target("cortex-m0plus", ("-mcpu=cortex-m0plus", "-mthumb"),
+                            "UC_CPU_ARM_CORTEX_M0", 48e6, "fixed"),
+    "cortex-m3": Target("cortex-m3", ("-mcpu=cortex-m3", "-mthumb"), "UC_CPU_ARM_CORTEX_M3",
+                        72e6, "fixed"),
+}
+OPT_LEVELS = ("-O2", "-Os")
+FLASH, FLASH_SIZE = 0x00000000, 0x00100000
+RAM, RAM_SIZE = 0x20000000, 0x00040000
+LINKER_SCRIPT = f"""
+MEMORY {{ FLASH (rx) : ORIGIN = {FLASH:#x}, LENGTH = {FLASH_SIZE:#x}
+         RAM (rwx)  : ORIGIN = {RAM:#x}, LENGTH = {RAM_SIZE:#x} }}
+SECTIONS {{
+  .text : {{ *(.text*) *(.rodata*) }} > FLASH
+  .data : {{ *(.data*) }} > RAM AT > FLASH
+  .bss (NOLOAD) : {{ *(.bss*) *(COMMON) }} > RAM
+}}
+"""
+
+
+def toolchain() -> str | None:
+    return shutil.which("arm-none-eabi-gcc")
+
+
+@dataclass
+class CrossBuild:
+    target: Target
+    opt: str
+    elf: Path
+    objects: dict[str, Path]  # source file -> object
+    stack_usage: dict[str, int]  # function -> static stack bytes (-fstack-usage)
+    manifest: dict[str, Any]
+
+
+def cross_build(drop: Path, target: str, opt: str, out: Path,
+                fp_contract: str = "off") -> CrossBuild:
+    gcc = toolchain()
+    if gcc is None:
+        raise RuntimeError("arm-none-eabi-gcc not found (apt-get install gcc-arm-none-eabi)")
+    t = TARGETS[target]
+    drop = Path(drop)
+    man = json.loads((drop / "manifest.json").read_text())
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    flags = [*t.cflags, opt, *WARNINGS, "-ffreestanding", f"-ffp-contract={fp_contract}",
+             "-ffunction-sections", "-fdata-sections", "-fstack-usage", "-I", str(drop)]
+    objects: dict[str, Path] = {}
+    for src in man["sources"] + man["selftest_sources"]:
+        obj = out / (Path(src).stem + ".o")
+        subprocess.run([gcc, *flags, "-c", str(drop / src), "-o", str(obj)], check=True,
+                       capture_output=True, text=True)
+        objects[src] = obj
+    script = out / "link.ld"
+    script.write_text(LINKER_SCRIPT)
+    elf = out / "drop.elf"
+    subprocess.run([gcc, *t.cflags, "-nostdlib", "-nostartfiles", "-T", str(script),
+                    *[str(o) for o in objects.values()], "-lgcc", "-o", str(elf)],
+                   check=True, capture_output=True, text=True)
+    stack: dict[str, int] = {}
+    for su in out.glob("*.su"):
+        for line in su.read_text().splitlines():
+            m = re.match(r".*:\d+:\d+:(\w+)\s+(\d+)\s+(\w+)", line)
+            if m:
+                stack[m.group(1)] = int(m.group(2))
+    return CrossBuild(t, opt, elf, objects, stack, man)
+
+
+def section_sizes(obj: Path) -> dict[str, int]:
+    """Bytes per output section kind of one object (.text, .rodata, .data, .bss)."""
+    from elftools.elf.elffile import ELFFile
+
+    sizes = {"text": 0, "rodata": 0, "data": 0, "bss": 0}
+    with open(obj, "rb") as fh:
+        for sec in ELFFile(fh).iter_sections():
+            for kind in sizes:
+                if sec.name == f".{kind}" or sec.name.startswith(f".{kind}."):
+                    sizes[kind] += sec["sh_size"]
+    return sizes
+
+
+class Emulator:
+    """One emulated core with one ELF loaded."""
+
+    RETURN = FLASH_SIZE - 0x100  # a halt address inside flash (holds a 'b .')
+
+    def __init__(self, build: CrossBuild):
+        import unicorn
+        from unicorn import arm_const
+        from elftools.elf.elffile import ELFFile
+
+        self.uc = unicorn.Uc(unicorn.UC_ARCH_ARM, unicorn.UC_MODE_THUMB | unicorn.UC_MODE_MCLASS)
+        self.uc.ctl_set_cpu_model(getattr(arm_const, build.target.cpu_model))
+        self.uc.mem_map(FLASH, FLASH_SIZE)
+        self.uc.mem_map(RAM, RAM_SIZE)
+        self.A = arm_const
+        self.manifest = build.manifest
+        self.symbols: dict[str, tuple[int, int]] = {}
+        with open(build.elf, "rb") as fh:
+            elf = ELFFile(fh)
+            for seg in elf.iter_segments():
+                if seg["p_type"] == "PT_LOAD" and seg["p_filesz"]:
+                    self.uc.mem_write(seg["p_paddr"], seg.data())
+                    if seg["p_vaddr"] != seg["p_paddr"]:  # .data: copy to RAM
+                        self.uc.mem_write(seg["p_vaddr"], seg.data())
+            for sym in elf.get_section_by_name(".symtab").iter_symbols():
+                if sym.name and sym["st_info"]["type"] in ("STT_FUNC", "STT_OBJECT"):
+                    self.symbols[sym.name] = (sym["st_value"], sym["st_size"])
+        self.uc.mem_write(self.RETURN, b"\xfe\xe7")  # b .
+        self.heap = RAM + 0x1000  # scratch for structs
+        self.stack_top = RAM + RAM_SIZE - 16
+        self._count = 0
+        self._min_sp = self.stack_top
+
+        def on_code(uc, address, size, data):
+            self._count += 1
+            sp = uc.reg_read(arm_const.UC_ARM_REG_SP)
+            if sp < self._min_sp:
+                self._min_sp = sp
+
+        self._hook = on_code
+        self._hook_handle = None
+
+    def address(self, symbol: str) -> int:
+        return self.symbols[symbol][0]
+
+    def alloc(self, size: int) -> int:
+        addr = self.heap
+        self.heap += (size + 7) & ~7
+        return addr
+
+    def call(self, func: str, *args: int, count: bool = False) -> tuple[int, int, int]:
+        """Call ``func`` with integer/pointer arguments. Returns (r0, instructions, stack bytes)."""
+        A = self.A
+        for reg, value in zip((A.UC_ARM_REG_R0, A.UC_ARM_REG_R1, A.UC_ARM_REG_R2,
+                               A.UC_ARM_REG_R3), args):
+            self.uc.reg_write(reg, value & 0xFFFFFFFF)
+        self.uc.reg_write(A.UC_ARM_REG_SP, self.stack_top)
+        self.uc.reg_write(A.UC_ARM_REG_LR, self.RETURN | 1)
+        self._count, self._min_sp = 0, self.stack_top
+        if count and self._hook_handle is None:
+            import unicorn
+
+            self._hook_handle = self.uc.hook_add(unicorn.UC_HOOK_CODE, self._hook)
+        elif not count and self._hook_handle is not None:
+            self.uc.hook_del(self._hook_handle)
+            self._hook_handle = None
+        self.uc.emu_start(self.address(func) | 1, self.RETURN)
+        return self.uc.reg_read(A.UC_ARM_REG_R0), self._count, self.stack_top - self._min_sp
+
+    def read_words(self, addr: int, n: int) -> bytes:
+        return bytes(self.uc.mem_read(addr, 4 * n))
+
+    def write(self, addr: int, data: bytes) -> None:
+        self.uc.mem_write(addr, data)
+
+
+class PILController:
+    """A generated controller running on the emulated core, behind the reference interface.
+
+    Struct layouts follow from the C rules for the drop's types: every field is 4 bytes
+    (float or int32_t), the state starts with the parameter pointer and ends with ``ready``.
+    """
+
+    def __init__(self, emu: Emulator, name: str, count: bool = False):
+        c = emu.manifest["controllers"][name]
+        self.emu, self.name, self.count = emu, name, count
+        self.fixed = emu.manifest["numeric"] == "fixed"
+        self.fmt = "<i" if self.fixed else "<f"
+        self.inputs = [f["name"] for f in c["inputs"]]
+        self.outputs = [f["name"] for f in c["outputs"] if f["name"] != "status"]
+        self.states = [f["name"] for f in c["state"]]
+        self.in_frac = {f["name"]: f["frac_bits"] for f in c["inputs"]}
+        self.out_frac = {f["name"]: f["frac_bits"] for f in c["outputs"]}
+        self.state_frac = {f["name"]: f["frac_bits"] for f in c["state"]}
+        self.st = emu.alloc(4 * (len(self.states) + 2))
+        self.inp = emu.alloc(4 * len(self.inputs))
+        self.out = emu.alloc(4 * (len(self.outputs) + 1))
+        self.fn = c
+        emu.call(c["init"], self.st, emu.address(c["params_default"]))
+        self.instructions: list[int] = []
+        self.stack: list[int] = []
+
+    def _put_inputs(self, values: Sequence[float | int]) -> None:
+        self.emu.write(self.inp, b"".join(struct.pack(self.fmt, v) for v in values))
+
+    def _phys_inputs(self, theta, omega, force_ref, force):
+        vals = {"theta": theta, "omega": omega, "force_ref": force_ref, "force": force}
+        if self.fixed:
+            return [to_raw(vals[n], self.in_frac[n]) for n in self.inputs]
+        return [vals[n] for n in self.inputs]
+
+    def reset(self, theta, omega, force_ref, force) -> None:
+        self._put_inputs(self._phys_inputs(theta, omega, force_ref, force))
+        self.emu.call(self.fn["reset"], self.st, self.inp)
+
+    def step_values(self, values: Sequence[float | int]) -> tuple[list, int]:
+        """Raw field values in (struct order), raw outputs and status out."""
+        self._put_inputs(values)
+        _, n, stack = self.emu.call(self.fn["step"], self.st, self.inp, self.out, count=self.count)
+        if self.count:
+            self.instructions.append(n)
+            self.stack.append(stack)
+        raw = self.emu.read_words(self.out, len(self.outputs) + 1)
+        outs = [struct.unpack_from(self.fmt, raw, 4 * i)[0] for i in range(len(self.outputs))]
+        status = struct.unpack_from("<I", raw, 4 * len(self.outputs))[0]
+        return outs, status
+
+    def step(self, theta, omega, force_ref, force) -> Output:
+        outs, status = self.step_values(self._phys_inputs(theta, omega, force_ref, force))
+        vals = dict(zip(self.outputs, outs))
+        if self.fixed:
+            vals = {k: from_raw(v, self.out_frac[k]) for k, v in vals.items()}
+        nan = float("nan")
+        return Output(torque=vals["torque"], theta_d=vals["theta_d"], error=vals["error"],
+                      s=vals.get("s", nan), k=vals.get("k", nan), td_hat=vals.get("td_hat", nan),
+                      saturated=bool(status & 1), status=status)
+
+    def set_state_values(self, values: Sequence[float | int]) -> None:
+        data = b"".join(struct.pack(self.fmt, v) for v in values)
+        self.emu.write(self.st + 4, data)
+        self.emu.write(self.st + 4 + 4 * len(self.states), b"\x01\x00\x00\x00")
+
+    def state_values(self) -> list:
+        raw = self.emu.read_words(self.st + 4, len(self.states))
+        return [struct.unpack_from(self.fmt, raw, 4 * i)[0] for i in range(len(self.states))]
+
+
+def selftest_on_target(emu: Emulator) -> tuple[int, float | int]:
+    """Run the drop's own self-test on the emulated core: (failures, worst deviation)."""
+    dev = emu.alloc(8)
+    failures, _, _ = emu.call("asmcgen_selftest", dev)
+    raw = emu.read_words(dev, 1)
+    worst = struct.unpack("<i" if emu.manifest["numeric"] == "fixed" else "<f", raw)[0]
+    return struct.unpack("<i", struct.pack("<I", failures))[0], worst
+
+
+def step_cost(build: CrossBuild, name: str, cases: Sequence[Mapping[str, Sequence]]) -> dict[str, float]:
+    """Instructions and stack of one step over the given raw cases (state and inputs)."""
+    emu = Emulator(build)
+    ctrl = PILController(emu, name, count=True)
+    for case in cases:
+        ctrl.set_state_values(case["state"])
+        ctrl.step_values(case["inputs"])
+    n = ctrl.instructions
+    return {"mean": sum(n) / len(n), "worst": max(n), "stack_measured": max(ctrl.stack)}

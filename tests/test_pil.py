@@ -1,0 +1,181 @@
+"""Processor in the loop: the drops cross-compiled for Cortex-M, run on an emulated core,
+against the host build of the same sources; cost figures; the all-C closed loop."""
+import json
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from firmware_sim import bench
+from firmware_sim.cbuild import CController, build
+from firmware_sim.closed_loop import simulate
+from firmware_sim.pil import (OPT_LEVELS, TARGETS, Emulator, PILController, cross_build,
+                              selftest_on_target, toolchain)
+
+ROOT = Path(__file__).resolve().parent.parent
+CONTROLLERS = ("pid", "smc", "asmc_dob")
+needs_arm = pytest.mark.skipif(toolchain() is None,
+                               reason="arm-none-eabi-gcc not installed (CI installs it)")
+
+
+@pytest.fixture(scope="module")
+def drops(tmp_path_factory, params):
+    return bench.generate_drops(params, tmp_path_factory.mktemp("pil-drops"))
+
+
+@pytest.fixture(scope="module")
+def builds(drops, tmp_path_factory):
+    if toolchain() is None:
+        pytest.skip("arm-none-eabi-gcc not installed (CI installs it)")
+    work = tmp_path_factory.mktemp("pil-builds")
+    return {(t, o): cross_build(drops[TARGETS[t].numeric], t, o, work / f"{t}{o}")
+            for t in TARGETS for o in OPT_LEVELS}
+
+
+@pytest.fixture(scope="module")
+def host(drops, tmp_path_factory):
+    cache = tmp_path_factory.mktemp("pil-host")
+    return {n: build(d, cache=cache) for n, d in drops.items()}
+
+
+@needs_arm
+def test_cross_builds_have_stack_usage(builds):
+    for (t, o), b in builds.items():
+        for name in CONTROLLERS:
+            assert f"{name}_step" in b.stack_usage, (t, o, name)
+            assert b.stack_usage[f"{name}_step"] <= 256
+
+
+@needs_arm
+def test_selftest_passes_on_every_emulated_core(builds):
+    for key, b in builds.items():
+        failures, worst = selftest_on_target(Emulator(b))
+        assert failures == 0, key
+        assert worst <= 1.0 if b.manifest["numeric"] != "fixed" else worst == 0, key
+
+
+def _bits(values, fmt):
+    return [struct.pack(fmt, v) for v in values]
+
+
+@needs_arm
+@pytest.mark.parametrize("target", sorted(TARGETS))
+def test_vectors_bit_for_bit_against_host(builds, host, params, target):
+    """Every golden case, one step from the same state: the emulated core and the host build
+    give the same bits (float32 built without contraction on both sides)."""
+    t = TARGETS[target]
+    fmt = "<i" if t.numeric == "fixed" else "<f"
+    mod = host[t.numeric]
+    for opt in OPT_LEVELS:
+        emu = Emulator(builds[(target, opt)])
+        for name in CONTROLLERS:
+            pil = PILController(emu, name)
+            c = CController(mod, name)
+            for case in bench.vector_cases(params, name, t.numeric):
+                pil.set_state_values(case["state"])
+                outs, status = pil.step_values(case["inputs"])
+                for field, v in zip(c.state_names, case["state"]):
+                    setattr(c._st, field, v)
+                c._st.ready = True
+                for field, v in zip(("theta", "omega", "force_ref", "force"), case["inputs"]):
+                    setattr(c._in, field, v)
+                c._step(c._st, c._in, c._out)
+                want = [getattr(c._out, f) for f in pil.outputs]
+                assert _bits(outs, fmt) == _bits(want, fmt), (target, opt, name, case)
+                assert status == c._out.status
+                assert _bits(pil.state_values(), fmt) == _bits(
+                    [getattr(c._st, f) for f in c.state_names], fmt)
+
+
+@needs_arm
+@pytest.mark.parametrize("target", sorted(TARGETS))
+def test_closed_loop_on_the_emulated_core(builds, host, params, target):
+    """paper-step with the plant in Python and the controller on the emulated core: the same
+    trajectory as with the host build in the loop."""
+    t = TARGETS[target]
+    emu = Emulator(builds[(target, "-O2")])
+    for name in ("asmc_dob",) if target != "cortex-m4f" else CONTROLLERS:
+        a = simulate(params, "paper-step", name, make=lambda n, p: PILController(emu, n))
+        b = simulate(params, "paper-step", name, make=lambda n, p: CController(host[t.numeric], n))
+        assert np.array_equal(a.torque, b.torque), name
+        assert np.array_equal(a.force, b.force), name
+
+
+@needs_arm
+def test_fused_multiply_add_difference_is_bounded(drops, host, params, tmp_path):
+    """GCC's ARM default contracts a*b + c into vfma. Built that way, the M4F differs from the
+    host by rounding only: the self-test still passes on the core, and no output moves by more
+    than the float32 vector tolerance."""
+    b = cross_build(drops["float32"], "cortex-m4f", "-O2", tmp_path / "fma", fp_contract="fast")
+    emu = Emulator(b)
+    assert selftest_on_target(emu)[0] == 0
+    from codegen.vectors import VECTOR_RTOL
+
+    differ = 0
+    for name in CONTROLLERS:
+        pil, c = PILController(emu, name), CController(host["float32"], name)
+        cases = bench.vector_cases(params, name, "float32")
+        got, want = [], []
+        for case in cases:
+            pil.set_state_values(case["state"])
+            outs, _ = pil.step_values(case["inputs"])
+            for field, v in zip(c.state_names, case["state"]):
+                setattr(c._st, field, v)
+            c._st.ready = True
+            for field, v in zip(("theta", "omega", "force_ref", "force"), case["inputs"]):
+                setattr(c._in, field, v)
+            c._step(c._st, c._in, c._out)
+            got.append(outs)
+            want.append([getattr(c._out, f) for f in pil.outputs])
+        got, want = np.array(got, dtype=np.float64), np.array(want, dtype=np.float64)
+        differ += int(np.sum(got != want))
+        scale = np.maximum(np.max(np.abs(want), axis=0), 1e-30)
+        assert np.all(np.abs(got - want) <= VECTOR_RTOL["float32"] * scale)
+    assert differ > 0  # the fused build really is different
+
+
+@needs_arm
+def test_committed_cost_table_is_current(params, builds):
+    """generated/COST.md is what `asmcgen bench --cost-md` measures now (deterministic for the
+    toolchain: instruction counts, sizes and stack do not depend on the machine)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        drops = bench.generate_drops(params, Path(tmp))
+        rows = bench.target_costs(params, drops, Path(tmp))
+    assert (ROOT / "generated" / "COST.md").read_text() == bench.cost_markdown(
+        rows, params["controller.sample_time_s"])
+    by = {(r["target"], r["opt"], r["controller"]): r for r in rows}
+    for r in rows:
+        assert 0 < r["instructions_mean"] <= r["instructions_worst"]
+        assert r["rom_bytes"] > 0 and r["ram_bytes"] >= r["state_bytes"]
+    # ASMC-DOB does more work than PID on every core
+    for t in TARGETS:
+        assert by[(t, "-O2", "asmc_dob")]["instructions_mean"] > by[(t, "-O2", "pid")]["instructions_mean"]
+
+
+def test_c_loop_reproduces_the_python_loop(params):
+    """Plant and controller in C give the trajectory of the Python plant with the same C
+    controller (cffi) in the loop."""
+    from codegen.cli import _c_controllers
+    from firmware_sim.c_loop import CLoop
+
+    loop = CLoop(params, "float64")
+    make = _c_controllers(params, "float64", CONTROLLERS)
+    for scenario in ("paper-step", "disturbance", "mismatch"):
+        for name in CONTROLLERS:
+            r = loop.run(scenario, name)
+            py = simulate(params, scenario, name, make=make)
+            assert np.max(np.abs(r["force"] - py.force)) <= 1e-9, (scenario, name)
+            assert np.max(np.abs(r["torque"] - py.torque)) <= 1e-9, (scenario, name)
+
+
+def test_bench_host_only_json(tmp_path, capsys):
+    from codegen.cli import main
+
+    out = tmp_path / "b.json"
+    assert main(["bench", "--host-only", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    for key in ("python_reference_steps_per_s", "cffi_sil_steps_per_s", "c_loop_steps_per_s"):
+        assert doc["host"][key] > 0
