@@ -139,17 +139,17 @@ class CController:
                       td_hat=self._value("td_hat") if "td_hat" in names else nan,
                       saturated=bool(st & 1), status=st)
 
-    def step_raw(self, raw_inputs: Mapping[str, int]) -> tuple[dict[str, int], int]:
-        """Fixed point: raw int32 in, raw int32 out (the C's own interface)."""
+    def step_raw(self, raw_inputs: Mapping[str, float | int]) -> tuple[dict[str, float | int], int]:
+        """The C's own interface: field values as stored (raw int32 for fixed point)."""
         for k, v in raw_inputs.items():
             setattr(self._in, k, v)
         self._step(self._st, self._in, self._out)
-        return {n: int(getattr(self._out, n)) for n in self.output_names}, int(self._out.status)
+        return {n: getattr(self._out, n) for n in self.output_names}, int(self._out.status)
 
-    def raw_state(self) -> dict[str, int]:
-        return {n: int(getattr(self._st, n)) for n in self.state_names}
+    def raw_state(self) -> dict[str, float | int]:
+        return {n: getattr(self._st, n) for n in self.state_names}
 
-    def set_raw_state(self, state: Mapping[str, int]) -> None:
+    def set_raw_state(self, state: Mapping[str, float | int]) -> None:
         for n in self.state_names:
             setattr(self._st, n, state[n])
         self._st.ready = True

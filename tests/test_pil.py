@@ -55,6 +55,13 @@ def test_selftest_passes_on_every_emulated_core(builds):
         assert worst <= 1.0 if b.manifest["numeric"] != "fixed" else worst == 0, key
 
 
+def _host_step(c, case):
+    """One step of the host build from a case's raw state and inputs (struct values)."""
+    c.set_raw_state(dict(zip(c.state_names, case["state"])))
+    outs, status = c.step_raw(dict(zip(("theta", "omega", "force_ref", "force"), case["inputs"])))
+    return outs, status
+
+
 def _bits(values, fmt):
     return [struct.pack(fmt, v) for v in values]
 
@@ -75,17 +82,11 @@ def test_vectors_bit_for_bit_against_host(builds, host, params, target):
             for case in bench.vector_cases(params, name, t.numeric):
                 pil.set_state_values(case["state"])
                 outs, status = pil.step_values(case["inputs"])
-                for field, v in zip(c.state_names, case["state"]):
-                    setattr(c._st, field, v)
-                c._st.ready = True
-                for field, v in zip(("theta", "omega", "force_ref", "force"), case["inputs"]):
-                    setattr(c._in, field, v)
-                c._step(c._st, c._in, c._out)
-                want = [getattr(c._out, f) for f in pil.outputs]
-                assert _bits(outs, fmt) == _bits(want, fmt), (target, opt, name, case)
-                assert status == c._out.status
-                assert _bits(pil.state_values(), fmt) == _bits(
-                    [getattr(c._st, f) for f in c.state_names], fmt)
+                want, want_status = _host_step(c, case)
+                assert _bits(outs, fmt) == _bits([want[f] for f in pil.outputs], fmt), (
+                    target, opt, name, case)
+                assert status == want_status
+                assert _bits(pil.state_values(), fmt) == _bits(list(c.raw_state().values()), fmt)
 
 
 @needs_arm
@@ -120,14 +121,9 @@ def test_fused_multiply_add_difference_is_bounded(drops, host, params, tmp_path)
         for case in cases:
             pil.set_state_values(case["state"])
             outs, _ = pil.step_values(case["inputs"])
-            for field, v in zip(c.state_names, case["state"]):
-                setattr(c._st, field, v)
-            c._st.ready = True
-            for field, v in zip(("theta", "omega", "force_ref", "force"), case["inputs"]):
-                setattr(c._in, field, v)
-            c._step(c._st, c._in, c._out)
+            host_out, _ = _host_step(c, case)
             got.append(outs)
-            want.append([getattr(c._out, f) for f in pil.outputs])
+            want.append([host_out[f] for f in pil.outputs])
         got, want = np.array(got, dtype=np.float64), np.array(want, dtype=np.float64)
         differ += int(np.sum(got != want))
         scale = np.maximum(np.max(np.abs(want), axis=0), 1e-30)
