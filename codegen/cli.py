@@ -180,12 +180,32 @@ def cmd_generate(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("generated") / args.numeric
     t0 = time.perf_counter()
     try:
-        files = generate(params, args.numeric, _controllers(args.controller), out)
+        files = generate(params, args.numeric, _controllers(args.controller), out,
+                         schedule=args.schedule)
     except GenerateError as exc:
         raise UserError(str(exc)) from None
     size = sum(len(t.encode()) for t in files.values())
     print(f"{out}: {len(files)} files, {size} bytes ({args.numeric}, "
           f"{', '.join(_controllers(args.controller))}) in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+# -- schedule -------------------------------------------------------------------------------
+def cmd_schedule(args: argparse.Namespace) -> int:
+    from codegen.schedule import schedule, schedule_csv, schedule_text
+
+    params = _load(args)
+    plies = schedule(params)
+    print(schedule_text(plies))
+    if args.csv:
+        _atomic_write(Path(args.csv), schedule_csv(plies).encode())
+        print(f"csv:  {args.csv}")
+    if args.json:
+        doc = {"layup": dict(params.section("layup")),
+               "plies": [{"ply": p.index, "surface_mm": p.surface_mm, "force_n": p.force_n,
+                          "ratio": p.ratio} for p in plies]}
+        _atomic_write(Path(args.json), (json.dumps(doc, indent=2) + "\n").encode())
+        print(f"json: {args.json}")
     return 0
 
 
@@ -259,6 +279,9 @@ def build_parser() -> argparse.ArgumentParser:
     g = sub.add_parser("generate", help="generate the C source drop")
     _add_config_args(g)
     g.add_argument("--numeric", choices=("float32", "float64", "fixed"), default="float32")
+    g.add_argument("--schedule", action="store_true",
+                   help="also emit the layup pressure schedule ([layup]) as a const table "
+                        "with a lookup function (asmcgen_schedule.[ch])")
     g.add_argument("--explain", action="store_true",
                    help="with --numeric fixed: print the format table (signal, range, format, "
                         "resolution, worst-case error) of every controller")
@@ -267,6 +290,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="output folder (default: generated/<numeric>); an existing folder is "
                         "replaced only if it holds an asmcgen drop")
     g.set_defaults(func=cmd_generate)
+
+    sc = sub.add_parser("schedule", help="ply-by-ply pressure of a variable-pressure layup")
+    _add_config_args(sc)
+    sc.add_argument("--csv", metavar="FILE", help="write the schedule as CSV")
+    sc.add_argument("--json", metavar="FILE", help="write the schedule as JSON")
+    sc.set_defaults(func=cmd_schedule)
 
     b = sub.add_parser("bench", help="cost on Cortex-M targets (emulated) and host throughput")
     _add_config_args(b)

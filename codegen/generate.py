@@ -68,19 +68,48 @@ class GenerateError(Exception):
     """A drop cannot be generated or written; the message is for the user."""
 
 
-def inputs_sha256(params: Params, numeric: str, controllers: Sequence[str]) -> str:
+def inputs_sha256(params: Params, numeric: str, controllers: Sequence[str],
+                  schedule: bool = False) -> str:
     doc = {"parameters": json.loads(params.canonical_json()), "numeric": numeric,
            "controllers": list(controllers), "generator": GENERATOR}
+    if schedule:
+        doc["schedule"] = True
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
 
-def _command(numeric: str, controllers: Sequence[str]) -> str:
+def _command(numeric: str, controllers: Sequence[str], schedule: bool = False) -> str:
     which = "all" if tuple(controllers) == CONTROLLERS else ",".join(controllers)
-    return f"asmcgen generate --numeric {numeric} --controller {which}"
+    return (f"asmcgen generate --numeric {numeric} --controller {which}"
+            + (" --schedule" if schedule else ""))
 
 
 def drop_context(params: Params, numeric: str = "float32",
-                 controllers: Sequence[str] = CONTROLLERS) -> dict[str, Any]:
+                 controllers: Sequence[str] = CONTROLLERS, schedule: bool = False) -> dict[str, Any]:
+    ctx = _controllers_context(params, numeric, controllers)
+    if schedule:
+        ctx["schedule"] = _schedule_context(params, numeric, ctx)
+        ctx["drop"]["inputs_sha256"] = inputs_sha256(params, numeric, controllers, True)
+        ctx["drop"]["command"] = _command(numeric, controllers, True)
+    return ctx
+
+
+def _schedule_context(params: Params, numeric: str, ctx: dict[str, Any]) -> dict[str, Any]:
+    from codegen.fixed_point import quantise
+    from codegen.schedule import schedule
+
+    lay = params.section("layup")
+    frac = None
+    if numeric == "fixed":
+        frac = next(i["frac"] for i in ctx["controllers"][0]["inputs"] if i["name"] == "force_ref")
+    plies = []
+    for p in schedule(params):
+        literal = str(quantise(p.force_n, frac)) if frac is not None else c_float_literal(p.force_n, numeric)
+        plies.append({"index": p.index, "force_n": p.force_n, "literal": literal})
+    return {**lay, "rows": plies, "frac": frac, "ctype": ctx["ctype"]}
+
+
+def _controllers_context(params: Params, numeric: str,
+                         controllers: Sequence[str]) -> dict[str, Any]:
     if numeric not in NUMERICS:
         raise GenerateError(f"--numeric '{numeric}': expected one of {', '.join(NUMERICS)}")
     for c in controllers:
@@ -241,6 +270,11 @@ def manifest(ctx: dict[str, Any], files: Sequence[str]) -> dict[str, Any]:
                         "input_range": 16},
         "controllers": controllers,
         "plant": drop["plant"],
+        **({"schedule": {"plies": len(ctx["schedule"]["rows"]), "source": "asmcgen_schedule.c",
+                         "table": "asmcgen_schedule_force", "lookup": "asmcgen_schedule_lookup",
+                         "ctype": ctype, "frac_bits": ctx["schedule"]["frac"],
+                         "force_n": [p["force_n"] for p in ctx["schedule"]["rows"]]}}
+           if "schedule" in ctx else {}),
     }
 
 
@@ -261,6 +295,10 @@ def render_drop(ctx: dict[str, Any]) -> dict[str, str]:
             for c in ctx["controllers"]:
                 files[pattern.format(name=c["name"])] = tpl.render(
                     **ctx, c=c, v=ctx["vectors"][c["name"]])
+    if "schedule" in ctx:
+        for template, name in (("schedule.h.j2", "asmcgen_schedule.h"),
+                               ("schedule.c.j2", "asmcgen_schedule.c")):
+            files[name] = env.get_template(template).render(**ctx, s=ctx["schedule"])
     files["manifest.json"] = json.dumps(manifest(ctx, list(files)), indent=2) + "\n"
     return dict(sorted(files.items()))
 
@@ -306,7 +344,7 @@ def write_drop(files: dict[str, str], out: Path) -> None:
 
 
 def generate(params: Params, numeric: str = "float32", controllers: Sequence[str] = CONTROLLERS,
-             out: Path | str = "generated/float32") -> dict[str, str]:
-    files = render_drop(drop_context(params, numeric, controllers))
+             out: Path | str = "generated/float32", schedule: bool = False) -> dict[str, str]:
+    files = render_drop(drop_context(params, numeric, controllers, schedule))
     write_drop(files, Path(out))
     return files

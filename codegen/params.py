@@ -149,6 +149,13 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         "force_max_n": Spec("float", -1e6, 1e6),
         "margin_pct": _nonneg(400.0),
     },
+    "layup": {
+        "plies": _int(1, 10000),
+        "ply_thickness_mm": _pos(100.0),
+        "platform_thickness_mm": _pos(1e4),
+        "modulus_ratio": _pos(1e6),
+        "outer_ply_force_n": _nonneg(1e6),
+    },
     "mismatch": {
         "inertia_scale": _pos(100.0),
         "damping_scale": _nonneg(100.0),

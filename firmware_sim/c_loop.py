@@ -6,6 +6,11 @@ of the simulated plant substituted), integrated with the same RK4 on the same su
 ``firmware_sim.plant``; the sensors are the same (encoder rounding, filtered backward
 difference, load-cell noise taken from the same random sequence, passed in). The controller is
 the generated drop's, called directly. Host-only code: it uses <math.h>.
+
+Run-time perturbations for Monte Carlo sweeps (``CLoop.run``; none needs a rebuild): the axis
+scales of ``AxisConstants.scaled``, the load-cell noise scale, whole samples of extra delay on
+the torque command and a scale on the encoder count. The defaults give the loop of
+``firmware_sim.closed_loop`` exactly.
 """
 from __future__ import annotations
 
@@ -104,11 +109,16 @@ static void advance(const plant_params_t *pp, double t, double ts, int substeps,
 }}
 """
 
+MAX_DELAY_SAMPLES = 64
+
 RUN_C = r"""
 #include "{name}.h"
 
+/* delay: whole samples of extra transport delay between the controller's torque command and
+   the plant (0 = the command of this sample drives the plant over this sample, as in
+   firmware_sim.closed_loop; d = the command of sample i - d, torque 0 before the first). */
 int run_{name}(const plant_params_t *pp, int n, double ts, int substeps, double q_enc,
-               double alpha, const double *noise, double f_step, double t_step,
+               double alpha, const double *noise, double f_step, double t_step, int delay,
                double *out_force, double *out_torque)
 {{
     {name}_state_t st;
@@ -116,6 +126,8 @@ int run_{name}(const plant_params_t *pp, int n, double ts, int substeps, double 
     {name}_output_t out;
     double theta = 0.0, omega = 0.0, torque = 0.0, w_est = 0.0;
     double prev = nearbyint(theta / q_enc) * q_enc;
+    double hist[{nhist}];
+    if (delay < 0 || delay > {maxd}) return -1;
     {name}_init(&st, &{name}_params_default);
     for (int i = 0; i < n; ++i) {{
         const double t = i * ts;
@@ -131,7 +143,9 @@ int run_{name}(const plant_params_t *pp, int n, double ts, int substeps, double 
         {name}_step(&st, &in, &out);
         out_force[i] = force;
         out_torque[i] = out.torque;
-        advance(pp, t, ts, substeps, out.torque, &theta, &omega, &torque);
+        hist[i % {nhist}] = out.torque;
+        advance(pp, t, ts, substeps, i >= delay ? hist[(i - delay) % {nhist}] : 0.0,
+                &theta, &omega, &torque);
     }}
     return 0;
 }}
@@ -160,7 +174,8 @@ class CLoop:
         ctype = "float" if self.numeric == "float32" else "double"
         fields = " ".join(f"double {n};" for n in PLANT_FIELDS)
         src = PLANT_C.format(fields=fields, domega=domega, dtorque=dtorque) + "".join(
-            RUN_C.format(name=c, ctype=ctype) for c in controllers)
+            RUN_C.format(name=c, ctype=ctype, maxd=MAX_DELAY_SAMPLES,
+                         nhist=MAX_DELAY_SAMPLES + 1) for c in controllers)
         digest = hashlib.sha256((src + str(drop)).encode()).hexdigest()[:16]
         modname = f"_asmcgen_loop_{digest}"
         if modname in sys.modules:
@@ -173,7 +188,7 @@ class CLoop:
             cdef = f"typedef struct {{ {fields} }} plant_params_t;\n" + "".join(
                 f"int run_{c}(const plant_params_t *pp, int n, double ts, int substeps, "
                 "double q_enc, double alpha, const double *noise, double f_step, double t_step, "
-                "double *out_force, double *out_torque);\n" for c in controllers)
+                "int delay, double *out_force, double *out_torque);\n" for c in controllers)
             ffi.cdef(cdef)
             (outdir / "loop.h").write_text(cdef)
             (outdir / "loop.c").write_text(src)
@@ -211,13 +226,33 @@ class CLoop:
         return pp, sc
 
     def run(self, scenario: str, controller: str, noise_scale: float = 1.0,
+            delay_samples: int = 0, encoder_scale: float = 1.0,
             **scale: float) -> dict[str, np.ndarray]:
+        """One closed-loop run; run-time perturbations, no rebuild:
+
+        - ``noise_scale``: multiplies the load-cell noise sigma (same random sequence);
+        - ``delay_samples``: whole samples of extra delay on the torque command, 0 to
+          ``MAX_DELAY_SAMPLES`` (the plant receives the command of ``delay_samples`` samples
+          earlier, torque 0 before the first); 0 is the loop of ``firmware_sim.closed_loop``;
+        - ``encoder_scale``: multiplies the encoder count (the angle quantisation step), so
+          the quantisation noise of the angle and of the speed estimate derived from it;
+        - ``**scale``: ``inertia``, ``damping``, ``stiffness``, ``friction`` multipliers of
+          the simulated axis (``AxisConstants.scaled``).
+
+        ``torque`` is the controller's command at each sample (before the delay).
+        """
+        d = int(delay_samples)
+        if d != delay_samples or not 0 <= d <= MAX_DELAY_SAMPLES:
+            raise ValueError(f"delay_samples {delay_samples!r}: expected an integer in "
+                             f"[0, {MAX_DELAY_SAMPLES}]")
+        if not (math.isfinite(encoder_scale) and encoder_scale > 0):
+            raise ValueError(f"encoder_scale {encoder_scale!r}: expected a finite value > 0")
         pp, sc = self.plant_params(scenario, controller, **scale)
         p = self.params
         ts = p["controller.sample_time_s"]
         n = int(round(sc.duration_s / ts)) + 1
         s = p.section("sensors")
-        q = 2.0 * math.pi / s["encoder_counts_per_rev"]
+        q = 2.0 * math.pi / s["encoder_counts_per_rev"] * encoder_scale
         tau = s["velocity_filter_tau_s"]
         alpha = math.exp(-ts / tau) if tau > 0 else 0.0
         rng = np.random.default_rng(s["noise_seed"])
@@ -225,8 +260,10 @@ class CLoop:
         force = np.empty(n)
         torque = np.empty(n)
         ffi = self.mod.ffi
-        getattr(self.mod.lib, f"run_{controller}")(
+        rc = getattr(self.mod.lib, f"run_{controller}")(
             pp, n, ts, self.substeps, q, alpha, ffi.cast("double *", noise.ctypes.data),
-            sc.force_step_n, sc.step_time_s, ffi.cast("double *", force.ctypes.data),
+            sc.force_step_n, sc.step_time_s, d, ffi.cast("double *", force.ctypes.data),
             ffi.cast("double *", torque.ctypes.data))
+        if rc != 0:
+            raise RuntimeError(f"run_{controller} returned {rc}")
         return {"t": np.arange(n) * ts, "force": force, "torque": torque}

@@ -55,6 +55,10 @@ def cdef_from_manifest(man: Mapping[str, Any]) -> str:
         lines.append(f"int32_t {c['selftest']}({ct} *max_dev);\n")
     ct = next(iter(man["controllers"].values()))["inputs"][0]["ctype"]
     lines.append(f"int32_t asmcgen_selftest({ct} *max_dev);\n")
+    if "schedule" in man:
+        s = man["schedule"]
+        lines.append(f"extern const {s['ctype']} {s['table']}[{s['plies']}];\n")
+        lines.append(f"{s['ctype']} {s['lookup']}(uint32_t ply);\n")
     return "".join(lines)
 
 
