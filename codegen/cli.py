@@ -97,6 +97,20 @@ def format_table(scenario: str, summary: str, metrics: dict[str, dict[str, float
     return "\n".join(lines)
 
 
+def format_ply_table(summary: str, plies: dict[str, list[dict[str, float]]], trim: bool) -> str:
+    names = list(plies)
+    lines = [f"scenario layup: {summary}", f"load-cell trim: {'on' if trim else 'off'}; error = "
+             "set-point - force over the second half of each ply (mean / RMS, N)", ""]
+    lines.append(f"{'ply':>4}{'set-point':>11}" + "".join(f"{CONTROLLER_LABELS[n]:>20}" for n in names))
+    for i, row in enumerate(plies[names[0]]):
+        cells = "".join(f"{plies[n][i]['mean_error_n']:>+10.2f} /{plies[n][i]['rms_error_n']:>7.2f} "
+                        for n in names)
+        lines.append(f"{row['ply']:>4}{row['set_point_n']:>11.1f}  {cells}")
+    worst = "".join(f"{max(abs(r['mean_error_n']) for r in plies[n]):>20.2f}" for n in names)
+    lines.append(f"{'worst |mean| (N)':>15}{worst}")
+    return "\n".join(lines)
+
+
 def _c_controllers(params: Params, numeric: str, controllers: Sequence[str]):
     """Generate the drop for these parameters into the build cache, build it, and return a
     factory of C controllers for the closed loop."""
@@ -133,9 +147,17 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
         make = lambda name, p: FixedModel(fixed_program(p, name))  # noqa: E731
     traces = [simulate(params, args.scenario, c, make=make) for c in _controllers(args.controller)]
-    metrics = {tr.controller: trace_metrics(tr) for tr in traces}
-    table = format_table(args.scenario, SCENARIOS[args.scenario], metrics,
-                         paper=args.scenario == "paper-step")
+    if args.scenario == "layup":
+        from firmware_sim.scenarios import build_scenario, ply_errors
+
+        sc = build_scenario("layup", params)
+        plies = {tr.controller: ply_errors(tr, sc) for tr in traces}
+        table = format_ply_table(SCENARIOS["layup"], plies, bool(params["trim.enabled"]))
+        metrics = {n: {"plies": rows} for n, rows in plies.items()}
+    else:
+        metrics = {tr.controller: trace_metrics(tr) for tr in traces}
+        table = format_table(args.scenario, SCENARIOS[args.scenario], metrics,
+                             paper=args.scenario == "paper-step")
     print(table)
 
     out = Path(args.out) if args.out else None
@@ -146,7 +168,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             "scenario": args.scenario,
             "impl": f"c-{args.numeric}" if args.impl == "c" else args.impl,
             "parameters_sha256": params.sha256(),
-            "controllers": {n: metrics_for_json(m) for n, m in metrics.items()},
+            "controllers": {n: (m if "plies" in m else metrics_for_json(m))
+                            for n, m in metrics.items()},
         }
         _atomic_write(json_path, (json.dumps(doc, indent=2, sort_keys=False) + "\n").encode())
         print(f"\nmetrics: {json_path}")

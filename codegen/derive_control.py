@@ -55,6 +55,8 @@ P = {
     "kp": Param("kp", "N*m/rad", "proportional gain"),
     "ki": Param("ki", "N*m/(rad*s)", "integral gain"),
     "kd": Param("kd", "N*m*s/rad", "derivative gain (on the speed error)"),
+    "k_trim": Param("k_trim", "1/s", "integral gain of the load-cell trim"),
+    "trim_max": Param("trim_max", "rad", "bound of the load-cell trim"),
 }
 S = {name: _sym(name) for name in P}
 Ts, Tmax, A, B = S["Ts"], S["torque_limit"], S["inertia"], S["damping"]
@@ -85,19 +87,31 @@ def _prefilter() -> tuple[list[tuple[str, sp.Expr]], list[StateLaw]]:
     return inter, states
 
 
-def _tracking() -> list[tuple[str, sp.Expr]]:
-    return [("e", _sym("pf_pos") - theta), ("e_dot", _sym("pf_vel") - omega)]
+def _tracking(trim: bool) -> list[tuple[str, sp.Expr]]:
+    """theta_d is the prefilter output, plus the load-cell trim when it is on."""
+    theta_d = _sym("pf_pos") + (_sym("trim") if trim else 0)
+    return [("theta_d", theta_d), ("e", _sym("theta_d") - theta), ("e_dot", _sym("pf_vel") - omega)]
+
+
+def _trim_state() -> StateLaw:
+    """trim' = k_trim (theta_d_prefilter - F_meas / (K_c b/2pi)): integral of the force error
+    in angle units; frozen while the torque saturates, kept within +-trim_max."""
+    return StateLaw(Signal("trim", "rad", "load-cell trim of the angle reference"),
+                    S["k_trim"] * (_sym("pf_pos") - force / k_lin), sp.S.Zero,
+                    freeze=y_saturated, clamp=(-S["trim_max"], S["trim_max"]))
 
 
 def _saturation(u_raw: sp.Expr) -> tuple[sp.Expr, sp.Basic]:
     return sp.Min(sp.Max(u_raw, -Tmax), Tmax), sp.StrictGreaterThan(sp.Abs(u_raw), Tmax)
 
 
-def _law(name: str) -> ContinuousLaw:
+def _law(name: str, trim: bool = False) -> ContinuousLaw:
     pf_inter, pf_states = _prefilter()
-    inter = pf_inter + _tracking()
+    inter = pf_inter + _tracking(trim)
+    if trim:
+        pf_states = pf_states + [_trim_state()]
     e, e_dot = _sym("e"), _sym("e_dot")
-    common = ["Ts", "torque_limit", "force_per_rad", "wn"]
+    common = ["Ts", "torque_limit", "force_per_rad", "wn"] + (["k_trim", "trim_max"] if trim else [])
     flag = (Signal("saturated", "", "the torque command hit the limit this step"),)
 
     if name == "pid":
@@ -110,7 +124,7 @@ def _law(name: str) -> ContinuousLaw:
                      r * force, freeze=y_saturated),
         ]
         outputs = [(Signal("torque", "N*m", "torque command, saturated"), torque),
-                   (Signal("theta_d", "rad", "angle reference"), _sym("pf_pos")),
+                   (Signal("theta_d", "rad", "angle reference"), _sym("theta_d")),
                    (Signal("error", "rad", "angle tracking error theta_d - theta"), e)]
         params = common + ["lead_over_2pi", "kp", "ki", "kd"]
         doc = "PID on the angle error, integral term frozen while the torque saturates."
@@ -156,7 +170,7 @@ def _law(name: str) -> ContinuousLaw:
             raise ValueError(f"controller '{name}': expected one of {', '.join(CONTROLLERS)}")
         torque, sat = _saturation(_sym("u_raw"))
         outputs = [(Signal("torque", "N*m", "torque command, saturated"), torque),
-                   (Signal("theta_d", "rad", "angle reference"), _sym("pf_pos")),
+                   (Signal("theta_d", "rad", "angle reference"), _sym("theta_d")),
                    (Signal("error", "rad", "angle tracking error theta_d - theta"), e),
                    (Signal("s", "rad/s", "sliding variable"), s)] + extra_out
 
@@ -170,12 +184,19 @@ def _law(name: str) -> ContinuousLaw:
     )
 
 
-def derive_controller(name: str, method: str, sample_time_s: float) -> DiscreteSystem:
-    return discretise(_law(name), method, sample_time_s, Ts)
+def derive_controller(name: str, method: str, sample_time_s: float,
+                      trim: bool = False) -> DiscreteSystem:
+    return discretise(_law(name, trim), method, sample_time_s, Ts)
 
 
-def continuous_law(name: str) -> ContinuousLaw:
-    return _law(name)
+def system_for(params: Params, name: str) -> DiscreteSystem:
+    """The discrete system of controller ``name`` with the options of a parameter file."""
+    return derive_controller(name, params["controller.discretisation"],
+                             params["controller.sample_time_s"], bool(params["trim.enabled"]))
+
+
+def continuous_law(name: str, trim: bool = False) -> ContinuousLaw:
+    return _law(name, trim)
 
 
 def param_values(name: str, params: Params) -> dict[str, float]:
@@ -190,6 +211,7 @@ def param_values(name: str, params: Params) -> dict[str, float]:
         "force_per_rad": kc * plant["lead_over_2pi"], "wn": c["prefilter_bandwidth_rad_s"],
         "kp": params["pid.kp_nm_per_rad"], "ki": params["pid.ki_nm_per_rad_s"],
         "kd": params["pid.kd_nm_s_per_rad"], "k_sw": params["smc.switching_gain_nm"],
+        "k_trim": params["trim.gain_rad_s"], "trim_max": params["trim.max_rad"],
     }
     values = dict(values)
     if name == "smc":
@@ -200,5 +222,5 @@ def param_values(name: str, params: Params) -> dict[str, float]:
                       adapt_rate=a["adapt_rate"], adapt_eps=a["adapt_eps_rad_s"],
                       adapt_eta=a["adapt_eta_nm"], gain_init=a["gain_initial_nm"],
                       gain_max=a["gain_max_nm"])
-    wanted = {p.name for p in _law(name).params}
+    wanted = {p.name for p in _law(name, bool(params["trim.enabled"])).params}
     return {k: float(v) for k, v in values.items() if k in wanted}

@@ -49,7 +49,7 @@ def derive_report(params: Params, controllers: Iterable[str], method: str,
 
     ts = params["controller.sample_time_s"]
     for name in controllers:
-        law = continuous_law(name)
+        law = continuous_law(name, bool(params["trim.enabled"]))
         out.append("")
         out.append(f"# Controller {name}: {law.doc}")
         out.append("## continuous law")
@@ -64,7 +64,7 @@ def derive_report(params: Params, controllers: Iterable[str], method: str,
             out.append(_assign(f"d/dt {s.signal.name}" if not latex else f"\\dot{{{s.signal.name}}}",
                                s.derivative, latex))
         out.append(end)
-        system = derive_controller(name, method, ts)
+        system = derive_controller(name, method, ts, bool(params["trim.enabled"]))
         values = param_values(name, params)
         coeffs = system.coefficient_values(values)
         out.append(f"## discrete system ({method}, Ts = {ts:g} s): outputs from the present "

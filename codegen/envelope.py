@@ -6,7 +6,7 @@ step is evaluated on the recorded inputs and states to get the named intermediat
 """
 from __future__ import annotations
 
-from codegen.derive_control import derive_controller, param_values
+from codegen.derive_control import param_values, system_for
 from codegen.fixed_point import Interval
 from codegen.params import Params
 
@@ -17,8 +17,7 @@ def simulated_envelope(params: Params, name: str) -> dict[str, Interval]:
     from firmware_sim.closed_loop import simulate
     from firmware_sim.reference import make_controller
 
-    system = derive_controller(name, params["controller.discretisation"],
-                               params["controller.sample_time_s"])
+    system = system_for(params, name)
     run = system.evaluator(param_values(name, params))
     lo: dict[str, float] = {}
     hi: dict[str, float] = {}

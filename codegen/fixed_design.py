@@ -6,7 +6,7 @@ import math
 
 import sympy as sp
 
-from codegen.derive_control import derive_controller, param_values
+from codegen.derive_control import param_values, system_for
 from codegen.envelope import simulated_envelope
 from codegen.fixed_point import (FixedProgram, Interval, build_program, check_increments,
                                  explain_text)
@@ -29,8 +29,7 @@ _CACHE: dict[tuple[str, str], FixedProgram] = {}
 def fixed_program(params: Params, name: str) -> FixedProgram:
     key = (params.sha256(), name)
     if key not in _CACHE:
-        system = derive_controller(name, params["controller.discretisation"],
-                                   params["controller.sample_time_s"])
+        system = system_for(params, name)
         _CACHE[key] = build_program(system, param_values(name, params), input_ranges(params),
                                     simulated_envelope(params, name),
                                     params["fixed.margin_pct"] / 100.0)
@@ -44,7 +43,7 @@ def meaningful_increments(params: Params, name: str) -> dict[str, float]:
     ts = params["controller.sample_time_s"]
     q = 2.0 * math.pi / params["sensors.encoder_counts_per_rev"]
     values = param_values(name, params)
-    system = derive_controller(name, params["controller.discretisation"], ts)
+    system = system_for(params, name)
     known = {**values, **system.coefficient_values(values)}
     inc = {"ie": ts * q, "xi": ts * values.get("ki", 0.0) * q}
     if name == "asmc_dob":

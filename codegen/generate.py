@@ -27,7 +27,7 @@ import jinja2
 from codegen import __version__
 from codegen.c_context import controller_context
 from codegen.c_printer import NUMERIC_TYPES, c_float_literal
-from codegen.derive_control import CONTROLLERS, derive_controller, param_values
+from codegen.derive_control import CONTROLLERS, param_values, system_for
 from codegen.derive_plant import derive_plant
 from codegen.params import Params
 from codegen.vectors import VECTOR_RTOL, golden_cases, vector_table
@@ -121,7 +121,7 @@ def _controllers_context(params: Params, numeric: str,
     if numeric == "fixed":
         return _fixed_drop_context(params, controllers)
     for name in controllers:
-        system = derive_controller(name, method, ts)
+        system = system_for(params, name)
         values = param_values(name, params)
         ctx = controller_context(system, values, numeric)
         cases, skipped = golden_cases(params, name, numeric)
@@ -153,8 +153,7 @@ def _fixed_drop_context(params: Params, controllers: Sequence[str]) -> dict[str,
 
     ctrl_ctx, vectors = [], {}
     for name in controllers:
-        system = derive_controller(name, params["controller.discretisation"],
-                                   params["controller.sample_time_s"])
+        system = system_for(params, name)
         prog = fixed_program(params, name)
         try:
             check_increments(prog, meaningful_increments(params, name))

@@ -149,12 +149,23 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         "force_max_n": Spec("float", -1e6, 1e6),
         "margin_pct": _nonneg(400.0),
     },
+    "trim": {
+        "enabled": _int(0, 1),
+        "gain_rad_s": _nonneg(1e4),
+        "max_rad": _pos(1e3),
+    },
     "layup": {
         "plies": _int(1, 10000),
         "ply_thickness_mm": _pos(100.0),
         "platform_thickness_mm": _pos(1e4),
         "modulus_ratio": _pos(1e6),
         "outer_ply_force_n": _nonneg(1e6),
+    },
+    "layup_run": {
+        "ply_duration_s": _pos(1e3),
+        "thickness_scale": _pos(10.0),
+        "stiffness_change_per_ply": Spec("float", -0.5, 1.0),
+        "ply_ramp_s": _nonneg(10.0),
     },
     "mismatch": {
         "inertia_scale": _pos(100.0),

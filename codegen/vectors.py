@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import sympy as sp
 
-from codegen.derive_control import derive_controller, param_values
+from codegen.derive_control import param_values, system_for
 from codegen.discrete import DiscreteSystem, _compile
 from codegen.params import Params
 
@@ -125,7 +125,7 @@ def _random_case(rng: np.random.Generator, force_per_rad: float) -> tuple[dict, 
               "force": rng.uniform(0.0, 600.0)}
     state = {"pf_pos": theta + rng.normal(0.0, spread),
              "pf_vel": omega + rng.normal(0.0, 10.0 * spread), "pf_acc": rng.normal(0.0, 5.0),
-             "ie": rng.normal(0.0, 1e-4), "xi": rng.normal(0.0, 1.0),
+             "ie": rng.normal(0.0, 1e-4), "xi": rng.normal(0.0, 1.0), "trim": rng.normal(0.0, 0.05),
              "z": rng.normal(0.0, 0.5) + 3.0 * omega,
              "k": float(rng.choice([0.01, 0.02, rng.uniform(0.01, 1.0)]))}
     return inputs, state
@@ -145,8 +145,7 @@ def golden_cases(params: Params, name: str, numeric: str, n_loop: int = 300,
     from firmware_sim.physics import axis_constants
     from firmware_sim.reference import make_controller
 
-    system = derive_controller(name, params["controller.discretisation"],
-                               params["controller.sample_time_s"])
+    system = system_for(params, name)
     check = AmbiguityCheck(system, param_values(name, params))
     limit = SWITCH_MARGIN_ULPS * UNIT_ROUNDOFF[numeric]
     states = [s.name for s in system.states]

@@ -48,11 +48,17 @@ def simulate(params: Params, scenario: str, controller: str, impl: str = "python
     cols = {k: np.empty(n) for k in ("t", "force_ref", "force", "force_meas", "theta",
                                       "theta_d", "torque", "s", "k", "td_hat")}
     t_, fr_, f_, fm_, th_, thd_, u_, s_, k_, td_ = cols.values()
+    layup = sc.layup
+    r = sc.plant.lead_over_2pi_m_per_rad
     for i in range(n):
         t = i * ts
+        if layup is not None:
+            plant.set_model(*layup.model(t))
         st = plant.state
         force = plant.contact_force(t, st.theta, st.omega)
         th_m, om_m, f_m = sensors.measure(st.theta, force)
+        if layup is not None:
+            th_m += layup.angle_offset_rad(t, r)
         f_ref = sc.force_ref(t)
         if i == 0:
             ctrl.reset(th_m, om_m, f_ref, f_m)

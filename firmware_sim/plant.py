@@ -47,6 +47,7 @@ class Disturbances:
     load_pulse_nm: float = 0.0
     load_pulse_start_s: float = 0.0
     load_pulse_length_s: float = 0.0
+    surface_offset_m: float = 0.0  # mean height of the surface below first contact (plies: < 0)
 
     @property
     def waviness_rad_s(self) -> float:
@@ -54,12 +55,13 @@ class Disturbances:
         return _TWO_PI * self.feed_speed_m_s / self.waviness_wavelength_m
 
     def surface(self, t: float) -> tuple[float, float]:
-        """Surface height h(t) under the roller (m) and its rate h'(t) (m/s)."""
+        """Surface height h(t) under the roller (m) and its rate h'(t) (m/s): the offset plus
+        the waviness."""
         a = self.waviness_amplitude_m
         if a == 0.0:
-            return 0.0, 0.0
+            return self.surface_offset_m, 0.0
         w = self.waviness_rad_s
-        return a * math.sin(w * t), a * w * math.cos(w * t)
+        return self.surface_offset_m + a * math.sin(w * t), a * w * math.cos(w * t)
 
     def load_torque(self, t: float) -> float:
         """Load torque (N*m) at time t: load_pulse_nm on [start, start + length), else 0."""
@@ -125,14 +127,16 @@ class Plant:
         has_fric = fc != 0.0
         lagged = tau > 0.0
 
+        off = dist.surface_offset_m
+
         def rhs(t, theta, omega, torque, cmd):
             v = r * omega
             if has_wav:
                 wt = wav_w * t
-                delta = r * theta - wav_a * sin(wt)
+                delta = r * theta - off - wav_a * sin(wt)
                 vrel = v - wav_aw * cos(wt)
             else:
-                delta = r * theta
+                delta = r * theta - off
                 vrel = v
             ext = torque
             if delta > 0.0:
@@ -149,6 +153,13 @@ class Plant:
             return omega, (ext - b * omega) * inv_a, dtorque
 
         return rhs
+
+    def set_model(self, ax: AxisConstants, dist: Disturbances) -> None:
+        """Change the axis or its surroundings between two periods (layup: a new ply); the
+        state carries over."""
+        if ax is not self.ax or dist is not self.dist:
+            self.ax, self.dist = ax, dist
+            self._rhs = self._make_rhs()
 
     def clamp_command(self, cmd: float) -> float:
         lim = self.ax.torque_limit_nm

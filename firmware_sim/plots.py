@@ -40,9 +40,10 @@ def _safe_name(s: str) -> str:
 
 
 def _error(trace: Trace) -> np.ndarray:
-    """Force error against the raw step set-point, NaN before the step (as in metrics)."""
+    """Force error against the raw set-point at each sample (the step's final value for a
+    step; the ply's set-point in a layup), NaN before the step (as in metrics)."""
     t = _arr(trace.t)
-    e = float(trace.force_step_n) - _arr(trace.force)
+    e = _arr(trace.force_ref) - _arr(trace.force)
     return np.where(t >= trace.step_time_s, e, np.nan)
 
 

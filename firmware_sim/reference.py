@@ -80,8 +80,10 @@ class Prefilter:
 
 
 class _Base:
+    """Prefilter, optional load-cell trim, guards; subclasses add their law and own states."""
+
     name = ""
-    STATE: tuple[str, ...] = ()
+    OWN_STATE: tuple[str, ...] = ()
 
     def __init__(self, ax: AxisConstants, params: Params):
         c = params.section("controller")
@@ -94,13 +96,23 @@ class _Base:
         self.force_per_rad = ax.force_per_rad_n
         self.prefilter = Prefilter(c["prefilter_bandwidth_rad_s"], self.ts, self.method)
         self.pf = (0.0, 0.0, 0.0)
+        self.trim_on = bool(params["trim.enabled"])
+        self.k_trim = params["trim.gain_rad_s"]
+        self.trim_max = params["trim.max_rad"]
+        self.trim = 0.0  # rad, load-cell trim of the angle reference
         self.ready = False  # init state: step outputs STATUS_NOT_READY until a reset
+
+    @property
+    def STATE(self) -> tuple[str, ...]:
+        return ("pf_pos", "pf_vel", "pf_acc") + (("trim",) if self.trim_on else ()) + self.OWN_STATE
 
     def reset(self, theta: float, omega: float, force_ref: float, force: float) -> None:
         """Bumpless start from the present measurements. Non-finite inputs leave the
         controller not ready."""
         self.ready = _finite(theta, omega, force_ref, force)
         if self.ready:
+            self.pf = (theta, omega, 0.0)  # theta_d starts where the axis is: no bump
+            self.trim = 0.0
             self._reset(theta, omega, force_ref, force)
 
     def step(self, theta: float, omega: float, force_ref: float, force: float) -> Output:
@@ -126,13 +138,33 @@ class _Base:
         self.ready = True
 
     def _state_tuple(self) -> tuple[float, ...]:
-        raise NotImplementedError
+        return (*self.pf, *((self.trim,) if self.trim_on else ()), *self._own())
 
     def _set_state_tuple(self, values: tuple[float, ...]) -> None:
+        self.pf = tuple(values[:3])
+        rest = values[3:]
+        if self.trim_on:
+            self.trim, rest = rest[0], rest[1:]
+        self._set_own(rest)
+
+    def _own(self) -> tuple[float, ...]:
         raise NotImplementedError
 
-    def _reset_prefilter(self, theta: float, omega: float) -> None:
-        self.pf = (theta, omega, 0.0)  # theta_d starts where the axis is: no bump
+    def _set_own(self, values: tuple[float, ...]) -> None:
+        raise NotImplementedError
+
+    def _reference(self) -> tuple[float, float, float]:
+        """theta_d (prefilter output plus the trim), theta_d', theta_d''."""
+        pos, vel, acc = self.pf
+        return pos + self.trim, vel, acc
+
+    def _advance_reference(self, force_ref: float, force: float, saturated: bool) -> None:
+        """Next prefilter state, and the trim: the force error in angle units integrated,
+        frozen while saturated, kept within +-trim_max."""
+        if self.trim_on and not saturated:
+            t = self.trim + self.ts * self.k_trim * (self.pf[0] - force / self.force_per_rad)
+            self.trim = min(max(t, -self.trim_max), self.trim_max)
+        self.pf = self.prefilter.advance(self.pf, force_ref / self.force_per_rad)
 
     def _saturate(self, u: float) -> tuple[float, bool]:
         if u > self.tmax:
@@ -144,7 +176,7 @@ class _Base:
 
 class PID(_Base):
     name = "pid"
-    STATE = ("pf_pos", "pf_vel", "pf_acc", "xi")
+    OWN_STATE = ("xi",)
 
     def __init__(self, ax: AxisConstants, params: Params):
         super().__init__(ax, params)
@@ -153,22 +185,21 @@ class PID(_Base):
         self.kd = params["pid.kd_nm_s_per_rad"]
         self.xi = 0.0  # N*m: the integral term Ki*int(e) itself, so a reset can preload it
 
-    def _state_tuple(self):
-        return (*self.pf, self.xi)
+    def _own(self):
+        return (self.xi,)
 
-    def _set_state_tuple(self, v):
-        self.pf, self.xi = v[:3], v[3]
+    def _set_own(self, v):
+        (self.xi,) = v
 
     def _reset(self, theta: float, omega: float, force_ref: float, force: float) -> None:
-        self._reset_prefilter(theta, omega)
         self.xi = self.r * force  # hold the present contact load: bumpless
 
     def _step(self, theta: float, omega: float, force_ref: float, force: float) -> Output:
-        pos, vel, _ = self.pf
+        pos, vel, _ = self._reference()
         e = pos - theta
         e_dot = vel - omega
         u, sat = self._saturate(self.kp * e + self.xi + self.kd * e_dot)
-        self.pf = self.prefilter.advance(self.pf, force_ref / self.force_per_rad)
+        self._advance_reference(force_ref, force, sat)
         if not sat:
             self.xi += self.ts * self.ki * e
         nan = math.nan
@@ -177,7 +208,7 @@ class PID(_Base):
 
 class SMC(_Base):
     name = "smc"
-    STATE = ("pf_pos", "pf_vel", "pf_acc", "ie")
+    OWN_STATE = ("ie",)
 
     def __init__(self, ax: AxisConstants, params: Params, lam: float | None = None):
         super().__init__(ax, params)
@@ -185,31 +216,29 @@ class SMC(_Base):
         self.k_sw = params["smc.switching_gain_nm"]
         self.ie = 0.0  # rad*s, integral of e
 
-    def _state_tuple(self):
-        return (*self.pf, self.ie)
+    def _own(self):
+        return (self.ie,)
 
-    def _set_state_tuple(self, v):
-        self.pf, self.ie = v[:3], v[3]
+    def _set_own(self, v):
+        (self.ie,) = v
 
     def _reset(self, theta: float, omega: float, force_ref: float, force: float) -> None:
-        self._reset_prefilter(theta, omega)
         self.ie = 0.0  # with e = e' = 0 at reset this makes s = 0
 
-    def _surface(self, theta: float, omega: float) -> tuple[float, float, float, float]:
-        """e, e', s (22) and u_eq (24)."""
-        pos, vel, acc = self.pf
+    def _surface(self, theta: float, omega: float) -> tuple[float, float, float, float, float]:
+        """theta_d, e, e', s (22) and u_eq (24)."""
+        pos, vel, acc = self._reference()
         lam = self.lam
         e = pos - theta
         e_dot = vel - omega
         s = e_dot + 2.0 * lam * e + lam * lam * self.ie
         u_eq = self.A * (acc + 2.0 * lam * e_dot + lam * lam * e) + self.B * omega
-        return e, e_dot, s, u_eq
+        return pos, e, e_dot, s, u_eq
 
     def _step(self, theta: float, omega: float, force_ref: float, force: float) -> Output:
-        pos = self.pf[0]
-        e, _, s, u_eq = self._surface(theta, omega)
+        pos, e, _, s, u_eq = self._surface(theta, omega)
         u, sat = self._saturate(u_eq + self.k_sw * _sign(s))  # (26)
-        self.pf = self.prefilter.advance(self.pf, force_ref / self.force_per_rad)
+        self._advance_reference(force_ref, force, sat)
         if not sat:
             self.ie += self.ts * e
         return Output(u, pos, e, s, self.k_sw, math.nan, sat, STATUS_SATURATED if sat else 0)
@@ -217,7 +246,7 @@ class SMC(_Base):
 
 class ASMCDOB(SMC):
     name = "asmc_dob"
-    STATE = ("pf_pos", "pf_vel", "pf_acc", "ie", "z", "k")
+    OWN_STATE = ("ie", "z", "k")
 
     def __init__(self, ax: AxisConstants, params: Params):
         a = params.section("asmc_dob")
@@ -231,11 +260,11 @@ class ASMCDOB(SMC):
         self.z = 0.0
         self.k = self.k0
 
-    def _state_tuple(self):
-        return (*self.pf, self.ie, self.z, self.k)
+    def _own(self):
+        return (self.ie, self.z, self.k)
 
-    def _set_state_tuple(self, v):
-        self.pf, self.ie, self.z, self.k = v[:3], v[3], v[4], v[5]
+    def _set_own(self, v):
+        self.ie, self.z, self.k = v
 
     def _reset(self, theta: float, omega: float, force_ref: float, force: float) -> None:
         super()._reset(theta, omega, force_ref, force)
@@ -243,14 +272,13 @@ class ASMCDOB(SMC):
         self.k = self.k0
 
     def _step(self, theta: float, omega: float, force_ref: float, force: float) -> Output:
-        pos = self.pf[0]
-        e, _, s, u_eq = self._surface(theta, omega)
+        pos, e, _, s, u_eq = self._surface(theta, omega)
         L, A, B, ts = self.L, self.A, self.B, self.ts
         td_hat = self.z - L * A * omega  # (30)
         k = self.k
         u, sat = self._saturate(u_eq + td_hat + k * _sign(s))  # (33)
 
-        self.pf = self.prefilter.advance(self.pf, force_ref / self.force_per_rad)
+        self._advance_reference(force_ref, force, sat)
         # Observer (30): z' = -L Td_hat + L (u - B w) = -L z + g, fed the applied torque.
         g = L * L * A * omega + L * (u - B * omega)
         if self.method == "tustin":

@@ -68,7 +68,7 @@ def test_mismatch_error_is_the_stiffness_error(params):
     assert np.mean(tr.force[ss]) == pytest.approx(expected, abs=0.5)
 
 
-@pytest.mark.parametrize("scenario", sorted(SCENARIOS))
+@pytest.mark.parametrize("scenario", sorted(s for s in SCENARIOS if s != "layup"))  # layup: test_layup.py
 @pytest.mark.parametrize("name", CONTROLLERS)
 def test_every_scenario_is_stable(params, scenario, name):
     tr = simulate(params, scenario, name)

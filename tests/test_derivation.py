@@ -78,16 +78,17 @@ def _random_case(rng, name, tmax):
               "force_ref": rng.uniform(0, 600), "force": rng.uniform(0, 600)}
     state = {"pf_pos": theta + rng.normal(0, spread), "pf_vel": omega + rng.normal(0, 10 * spread),
              "pf_acc": rng.normal(0, 5.0), "ie": rng.normal(0, 1e-4),
-             "xi": rng.normal(0, 1.0), "z": rng.normal(0, 2.0) + 3.0 * omega,
+             "xi": rng.normal(0, 1.0), "trim": rng.normal(0, 0.05), "z": rng.normal(0, 2.0) + 3.0 * omega,
              "k": rng.choice([0.01, 0.02, rng.uniform(0.01, 1.0)])}
     return inputs, state
 
 
+@pytest.mark.parametrize("trim", [0, 1])
 @pytest.mark.parametrize("method", ["euler", "tustin"])
 @pytest.mark.parametrize("name", CONTROLLERS)
-def test_sympy_system_equals_reference(params, name, method):
-    p = params.replace({"controller.discretisation": method})
-    system = derive_controller(name, method, p["controller.sample_time_s"])
+def test_sympy_system_equals_reference(params, name, method, trim):
+    p = params.replace({"controller.discretisation": method, "trim.enabled": trim})
+    system = derive_controller(name, method, p["controller.sample_time_s"], bool(trim))
     run = system.evaluator(param_values(name, p))
     reset = system.reset_evaluator(param_values(name, p))
     ref = make_controller(name, p)

@@ -165,7 +165,7 @@ def _random_cases(rng, n, params, name, numeric):
         inputs = {"theta": theta, "omega": omega, "force_ref": rng.uniform(0, 600),
                   "force": rng.uniform(0, 600)}
         full = {"pf_pos": theta + rng.normal(0, spread), "pf_vel": omega + rng.normal(0, 10 * spread),
-                "pf_acc": rng.normal(0, 5.0), "ie": rng.normal(0, 1e-4), "xi": rng.normal(0, 1.0),
+                "pf_acc": rng.normal(0, 5.0), "ie": rng.normal(0, 1e-4), "xi": rng.normal(0, 1.0), "trim": rng.normal(0, 0.05),
                 "z": rng.normal(0, 0.5) + 3 * omega,
                 "k": float(rng.choice([0.01, 0.02, rng.uniform(0.01, 1.0)]))}
         state = {k: full[k] for k in names}

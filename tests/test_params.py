@@ -18,7 +18,8 @@ UNIT_SUFFIX = re.compile(
 UNITLESS = {"pole_pairs", "pole_arc_coefficient", "turns", "coefficient", "k_prime",
             "ripple_periods_per_rev", "encoder_counts_per_rev", "noise_seed", "discretisation",
             "adapt_rate", "ripple_scale", "inertia_scale", "damping_scale", "stiffness_scale",
-            "friction_scale", "plies", "modulus_ratio"}
+            "friction_scale", "plies", "modulus_ratio", "enabled", "thickness_scale",
+            "stiffness_change_per_ply"}
 
 
 def test_default_loads_and_covers_schema(params):

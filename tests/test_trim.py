@@ -1,0 +1,70 @@
+"""Load-cell trim: the optional outer loop on the measured force (issue 6, part 3)."""
+import numpy as np
+import pytest
+
+from codegen.generate import drop_context, render_drop, write_drop
+from codegen.params import load_params
+from firmware_sim.cbuild import CController, build
+from firmware_sim.closed_loop import simulate
+from firmware_sim.metrics import trace_metrics
+from firmware_sim.reference import make_controller
+
+CONTROLLERS = ("pid", "smc", "asmc_dob")
+
+
+@pytest.fixture(scope="module")
+def trim_params():
+    return load_params(None, ["trim.enabled=1"])
+
+
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_trim_removes_the_stiffness_error(params, trim_params, name):
+    """mismatch (contact 20 % softer than modelled): without the trim the force settles 20 %
+    low; with it the static error is gone to within 2 % of what it was."""
+    off = trace_metrics(simulate(params, "mismatch", name))
+    on = trace_metrics(simulate(trim_params, "mismatch", name))
+    assert abs(off["ss_mean_error_n"]) > 50.0
+    assert abs(on["ss_mean_error_n"]) < 0.02 * abs(off["ss_mean_error_n"])
+    assert on["ss_rms_error_n"] < 0.05 * off["ss_rms_error_n"]
+    assert on["overshoot_pct"] < 2.0
+
+
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_trim_with_zero_gain_is_the_paper_law(params, name):
+    """The trim state with gain 0 never moves: the trajectory is the paper's law, bit for bit."""
+    zero = load_params(None, ["trim.enabled=1", "trim.gain_rad_s=0"])
+    a = simulate(params, "paper-step", name)
+    b = simulate(zero, "paper-step", name)
+    assert np.array_equal(a.force, b.force) and np.array_equal(a.torque, b.torque)
+
+
+def test_trim_is_bounded_and_frozen_while_saturated(trim_params):
+    ctrl = make_controller("pid", trim_params)
+    ctrl.reset(0.0, 0.0, 300.0, 0.0)
+    theta, omega = 0.0, 0.0
+    for _ in range(3000):  # the axis follows perfectly, the load cell reads nothing:
+        out = ctrl.step(theta, omega, 300.0, 0.0)  # the trim runs to its bound and stops there
+        assert not out.saturated
+        theta, omega = out.theta_d, ctrl.get_state()["pf_vel"]
+    assert ctrl.get_state()["trim"] == trim_params["trim.max_rad"]
+    # while the torque saturates the trim does not move
+    ctrl = make_controller("asmc_dob", trim_params)
+    ctrl.reset(0.0, 0.0, 300.0, 0.0)
+    ctrl.set_state({**ctrl.get_state(), "pf_pos": 2.0, "trim": 0.1})
+    out = ctrl.step(0.0, 0.0, 300.0, 0.0)
+    assert out.saturated
+    assert ctrl.get_state()["trim"] == 0.1
+
+
+@pytest.mark.parametrize("numeric", ["float32", "fixed"])
+def test_trim_drop(trim_params, tmp_path, numeric):
+    """The generated C with the trim: self-test passes; in the loop it matches its model."""
+    out = tmp_path / numeric
+    write_drop(render_drop(drop_context(trim_params, numeric, ("asmc_dob",))), out)
+    mod = build(out, cache=tmp_path / "cffi")
+    dev = mod.ffi.new(("int32_t" if numeric == "fixed" else "float") + " *")
+    assert mod.lib.asmcgen_selftest(dev) == 0
+    c = simulate(trim_params, "mismatch", "asmc_dob", make=lambda n, p: CController(mod, n))
+    ref = simulate(trim_params, "mismatch", "asmc_dob")
+    assert trace_metrics(c)["ss_rms_error_n"] == pytest.approx(
+        trace_metrics(ref)["ss_rms_error_n"], rel=0.05)
