@@ -339,6 +339,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="discretisation (default: controller.discretisation)")
     d.add_argument("--latex", action="store_true", help="print LaTeX instead of text")
     d.set_defaults(func=cmd_derive)
+
+    from firmware_sim.robustness import add_parser as add_robustness_parser
+
+    add_robustness_parser(sub)
     return p
 
 

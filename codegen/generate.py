@@ -115,8 +115,6 @@ def _controllers_context(params: Params, numeric: str,
     for c in controllers:
         if c not in CONTROLLERS:
             raise GenerateError(f"--controller '{c}': expected one of {', '.join(CONTROLLERS)}, all")
-    method = params["controller.discretisation"]
-    ts = params["controller.sample_time_s"]
     ctrl_ctx, vectors = [], {}
     if numeric == "fixed":
         return _fixed_drop_context(params, controllers)
