@@ -107,13 +107,17 @@ class _Base:
         return ("pf_pos", "pf_vel", "pf_acc") + (("trim",) if self.trim_on else ()) + self.OWN_STATE
 
     def reset(self, theta: float, omega: float, force_ref: float, force: float) -> None:
-        """Bumpless start from the present measurements. Non-finite inputs leave the
-        controller not ready."""
+        """Bumpless start from the present measurements. Non-finite inputs, or a start state
+        that would not be finite, leave the controller not ready (and the state as it was)."""
         self.ready = _finite(theta, omega, force_ref, force)
         if self.ready:
+            saved = self._state_tuple()
             self.pf = (theta, omega, 0.0)  # theta_d starts where the axis is: no bump
             self.trim = 0.0
             self._reset(theta, omega, force_ref, force)
+            if not _finite(*self._state_tuple()):  # finite inputs, non-finite start: not ready
+                self._set_state_tuple(saved)
+                self.ready = False
 
     def step(self, theta: float, omega: float, force_ref: float, force: float) -> Output:
         """One sample: guards, then the control law of the subclass."""

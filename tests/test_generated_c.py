@@ -325,6 +325,12 @@ def test_reset_bumpless_and_faults(mods, params, name):
         assert c.get_state() == before  # state held
     c.reset(float("nan"), 0.0, 0.0, 0.0)
     assert not c.ready
+    # finite inputs whose start state is not finite (found by the fuzzer): not ready either,
+    # in the C and in the reference alike
+    c.reset(theta, 3.4e38, force, force)  # z = L A omega overflows float32
+    ref = make_controller(name, params)
+    ref.reset(theta, 1.7e308, force, force)  # and float64
+    assert c.ready == ref.ready == (name != "asmc_dob")
 
 
 # -- the command ----------------------------------------------------------------------------

@@ -83,12 +83,24 @@ void asmc_dob_reset(asmc_dob_state_t *st, const asmc_dob_input_t *in)
         st->ready = false;
         return;
     }
-    st->pf_pos = in->theta;
-    st->pf_vel = in->omega;
-    st->pf_acc = 0.0f;
-    st->ie = 0.0f;
-    st->z = p->c5*in->omega + in->force*p->lead_over_2pi;
-    st->k = p->gain_init;
+    const float r_pf_pos = in->theta;
+    const float r_pf_vel = in->omega;
+    const float r_pf_acc = 0.0f;
+    const float r_ie = 0.0f;
+    const float r_z = p->c5*in->omega + in->force*p->lead_over_2pi;
+    const float r_k = p->gain_init;
+    /* Finite inputs can still give a non-finite start (omega near the type's maximum): then
+     * the controller stays not ready rather than latch a fault. */
+    if (!asmc_dob_finite((r_pf_pos - r_pf_pos) + (r_pf_vel - r_pf_vel) + (r_pf_acc - r_pf_acc) + (r_ie - r_ie) + (r_z - r_z) + (r_k - r_k))) {
+        st->ready = false;
+        return;
+    }
+    st->pf_pos = r_pf_pos;
+    st->pf_vel = r_pf_vel;
+    st->pf_acc = r_pf_acc;
+    st->ie = r_ie;
+    st->z = r_z;
+    st->k = r_k;
     st->ready = true;
 }
 

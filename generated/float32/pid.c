@@ -61,10 +61,20 @@ void pid_reset(pid_state_t *st, const pid_input_t *in)
         st->ready = false;
         return;
     }
-    st->pf_pos = in->theta;
-    st->pf_vel = in->omega;
-    st->pf_acc = 0.0f;
-    st->xi = in->force*p->lead_over_2pi;
+    const float r_pf_pos = in->theta;
+    const float r_pf_vel = in->omega;
+    const float r_pf_acc = 0.0f;
+    const float r_xi = in->force*p->lead_over_2pi;
+    /* Finite inputs can still give a non-finite start (omega near the type's maximum): then
+     * the controller stays not ready rather than latch a fault. */
+    if (!pid_finite((r_pf_pos - r_pf_pos) + (r_pf_vel - r_pf_vel) + (r_pf_acc - r_pf_acc) + (r_xi - r_xi))) {
+        st->ready = false;
+        return;
+    }
+    st->pf_pos = r_pf_pos;
+    st->pf_vel = r_pf_vel;
+    st->pf_acc = r_pf_acc;
+    st->xi = r_xi;
     st->ready = true;
 }
 

@@ -69,10 +69,20 @@ void smc_reset(smc_state_t *st, const smc_input_t *in)
         st->ready = false;
         return;
     }
-    st->pf_pos = in->theta;
-    st->pf_vel = in->omega;
-    st->pf_acc = 0.0f;
-    st->ie = 0.0f;
+    const float r_pf_pos = in->theta;
+    const float r_pf_vel = in->omega;
+    const float r_pf_acc = 0.0f;
+    const float r_ie = 0.0f;
+    /* Finite inputs can still give a non-finite start (omega near the type's maximum): then
+     * the controller stays not ready rather than latch a fault. */
+    if (!smc_finite((r_pf_pos - r_pf_pos) + (r_pf_vel - r_pf_vel) + (r_pf_acc - r_pf_acc) + (r_ie - r_ie))) {
+        st->ready = false;
+        return;
+    }
+    st->pf_pos = r_pf_pos;
+    st->pf_vel = r_pf_vel;
+    st->pf_acc = r_pf_acc;
+    st->ie = r_ie;
     st->ready = true;
 }
 

@@ -1,0 +1,345 @@
+"""Fuzzing the generated drops under ASan + UBSan, and the fixed-point helpers against the
+Python semantics of firmware_sim/fixed_model.py (hypothesis, cffi API mode)."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+from fractions import Fraction
+from pathlib import Path
+
+import pytest
+
+from codegen.fixed_point import INT32_MAX, INT32_MIN
+from codegen.generate import drop_context, render_drop, write_drop
+from firmware_sim.fixed_model import align, rshift_round, sat32
+from firmware_sim.fuzz import RUN_ENV, fuzz_drop, toolchain_problem
+
+hypothesis = pytest.importorskip("hypothesis")
+from hypothesis import example, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+STEPS = 20_000
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+HYP = settings(max_examples=400, deadline=None, database=None)
+
+
+@pytest.fixture(scope="session")
+def sanitizers():
+    problem = toolchain_problem()
+    if problem:
+        pytest.skip(problem)
+
+
+@pytest.fixture(scope="session")
+def fuzz_drop_dirs(tmp_path_factory, params):
+    """The three drops for the default parameters, generated on first use."""
+    base = tmp_path_factory.mktemp("fuzz-drops")
+    made: dict[str, Path] = {}
+
+    def get(numeric: str) -> Path:
+        if numeric not in made:
+            write_drop(render_drop(drop_context(params, numeric)), base / numeric)
+            made[numeric] = base / numeric
+        return made[numeric]
+    return get
+
+
+# -- the fuzz -------------------------------------------------------------------------------
+@pytest.mark.parametrize("numeric", ["float32", "float64", "fixed"])
+def test_fuzz_drop(numeric, sanitizers, fuzz_drop_dirs, params, tmp_path):
+    drop = fuzz_drop_dirs(numeric)
+    res = fuzz_drop(drop, params, steps=STEPS, seed=20240606, workdir=tmp_path)
+    assert res.sanitizer is None, res.sanitizer
+    assert res.violation is None, res.violation
+    assert res.ok, (res.returncode, res.stdout[-2000:], res.stderr[-2000:])
+    assert res.compile_warnings == "", res.compile_warnings
+    man = json.loads((drop / "manifest.json").read_text())
+    assert list(res.counts) == list(man["controllers"])
+    for name, c in res.counts.items():
+        assert c["steps"] == STEPS, name
+        # the bad-input paths were really taken, and so was the plain unsaturated path
+        if numeric == "fixed":
+            assert c["input_range"] > 0, name
+            assert c["input_fault"] == 0 and c["numeric_fault"] == 0, name
+        else:
+            assert c["input_fault"] > 0, name
+            assert c["bad_inputs"] > 0, name
+        assert c["saturated"] > 0, name
+        assert c["steps"] - c["saturated"] - c["input_fault"] - c["not_ready"] > STEPS // 10, name
+        assert c["not_ready"] > 0 and c["resets"] > 0, name
+
+
+PLANTS = {
+    # a NaN speed is not flagged
+    "float32-missing-input-fault": ("float32", "pid", """
+    if (in->omega != in->omega) out->status = 0u;
+""", "non-finite input: expected status INPUT_FAULT"),
+    # one LSB above the limit while saturated
+    "fixed-torque-over-limit": ("fixed", "smc", """
+    if ((out->status & ASMCGEN_STATUS_SATURATED) && out->torque > 0) out->torque += 1;
+""", "|torque| above the torque limit"),
+    # signed overflow in the controller: a sanitizer report
+    "float32-signed-overflow": ("float32", "asmc_dob", """
+    if (in->force_ref > 600.0f) {
+        static volatile int32_t big = INT32_MAX;
+        int32_t x = big;
+        x += (int32_t)(in->force_ref > 0.0f);
+        big = x;
+    }
+""", None),
+}
+
+
+@pytest.mark.parametrize("plant", list(PLANTS))
+def test_fuzz_finds_planted_bugs(plant, sanitizers, fuzz_drop_dirs, params, tmp_path):
+    """The checks are not vacuous: a wrapper around one step function (the drop otherwise as
+    generated) with a planted bug makes the fuzz fail the way it should."""
+    numeric, name, code, expect = PLANTS[plant]
+    drop = tmp_path / "drop"
+    shutil.copytree(fuzz_drop_dirs(numeric), drop)
+    src = drop / f"{name}.c"
+    src.rename(drop / f"{name}_orig.c")
+    src.write_text(
+        f"#define {name}_step {name}_step_orig\n#include \"{name}_orig.c\"\n#undef {name}_step\n"
+        f"void {name}_step({name}_state_t *st, const {name}_input_t *in, {name}_output_t *out);\n"
+        f"void {name}_step({name}_state_t *st, const {name}_input_t *in, {name}_output_t *out)\n"
+        f"{{\n    {name}_step_orig(st, in, out);{code}}}\n")
+    res = fuzz_drop(drop, params, steps=STEPS, seed=3, workdir=tmp_path / "build")
+    assert not res.ok
+    assert res.failed_controller == name
+    if expect is None:
+        assert res.sanitizer and "signed integer overflow" in res.sanitizer, res.stderr[-2000:]
+    else:
+        assert res.sanitizer is None, res.sanitizer
+        assert res.violation and expect in res.violation, res.stdout[-2000:]
+        assert f"controller={name}" in res.violation
+
+
+# -- the fixed-point helpers against the Python semantics ----------------------------------
+HELPERS_CDEF = """
+int32_t w_sat32(int64_t x);
+int64_t w_rsr64(int64_t x, unsigned s);
+int64_t w_lsl64(int64_t x, unsigned s);
+int32_t w_lsl_sat32(int32_t x, unsigned s);
+int32_t w_clamp_i32(int32_t x, int32_t lo, int32_t hi);
+int32_t w_min_i32(int32_t a, int32_t b);
+int32_t w_max_i32(int32_t a, int32_t b);
+int32_t w_abs_sat32(int32_t x);
+int32_t w_sgn_i32(int32_t x);
+"""
+HELPERS_SRC = """
+#include "asmcgen_fixed.h"
+int32_t w_sat32(int64_t x) { return asmcgen_sat32(x); }
+int64_t w_rsr64(int64_t x, unsigned s) { return asmcgen_rsr64(x, s); }
+int64_t w_lsl64(int64_t x, unsigned s) { return asmcgen_lsl64(x, s); }
+int32_t w_lsl_sat32(int32_t x, unsigned s) { return asmcgen_lsl_sat32(x, s); }
+int32_t w_clamp_i32(int32_t x, int32_t lo, int32_t hi) { return asmcgen_clamp_i32(x, lo, hi); }
+int32_t w_min_i32(int32_t a, int32_t b) { return asmcgen_min_i32(a, b); }
+int32_t w_max_i32(int32_t a, int32_t b) { return asmcgen_max_i32(a, b); }
+int32_t w_abs_sat32(int32_t x) { return asmcgen_abs_sat32(x); }
+int32_t w_sgn_i32(int32_t x) { return asmcgen_sgn_i32(x); }
+"""
+
+
+@pytest.fixture(scope="session")
+def helpers(fuzz_drop_dirs, tmp_path_factory):
+    if shutil.which("gcc") is None:
+        pytest.skip("gcc not installed")
+    import cffi
+
+    drop = fuzz_drop_dirs("fixed")
+    out = tmp_path_factory.mktemp("fixed-helpers")
+    modname = "_asmcgen_fixed_helpers_" + out.name.replace("-", "_")
+    ffi = cffi.FFI()
+    ffi.cdef(HELPERS_CDEF)
+    ffi.set_source(modname, HELPERS_SRC, include_dirs=[str(drop)],
+                   extra_compile_args=["-std=c99", "-O2"])
+    so = ffi.compile(tmpdir=str(out), verbose=False)
+    spec = importlib.util.spec_from_file_location(modname, so)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    sys.modules[modname] = mod
+    return mod.lib
+
+
+# The model's statement of each operation (firmware_sim/fixed_model.py): sat32 and
+# rshift_round are functions there; lsl_sat32 is a "convert" to more fractional bits,
+# sat32(align(x, 0, s)); abs, sgn, min, max and the input clamp are written inline in
+# FixedModel._eval, restated here in the same words.
+def model_abs(x):
+    return INT32_MAX if x == INT32_MIN else abs(x)
+
+
+def model_sgn(x):
+    return (x > 0) - (x < 0)
+
+
+def model_clamp(x, lo, hi):
+    return min(max(x, lo), hi)
+
+
+int32 = st.integers(INT32_MIN, INT32_MAX)
+int64 = st.integers(INT64_MIN, INT64_MAX)
+RSR_X = 2**62 - 1  # |x| < 2^62
+
+
+@HYP
+@given(x=st.integers(-RSR_X, RSR_X), s=st.integers(1, 62))
+@example(x=RSR_X, s=62)
+@example(x=-RSR_X, s=62)
+@example(x=RSR_X, s=1)
+@example(x=-RSR_X, s=1)
+@example(x=-1, s=1)  # -1/2 rounds to 0 (ties toward +infinity)
+@example(x=1, s=1)
+@example(x=-3, s=1)  # -3/2 rounds to -1
+def test_rsr64(helpers, x, s):
+    got = helpers.w_rsr64(x, s)
+    assert got == rshift_round(x, s) == align(x, s, 0)
+    assert got == math.floor(Fraction(x, 2**s) + Fraction(1, 2))
+
+
+@HYP
+@given(x=int64)
+@example(x=INT64_MIN)
+@example(x=INT64_MAX)
+@example(x=INT32_MAX + 1)
+@example(x=INT32_MIN - 1)
+@example(x=INT32_MAX)
+@example(x=INT32_MIN)
+def test_sat32(helpers, x):
+    assert helpers.w_sat32(x) == sat32(x)
+
+
+@HYP
+@given(x=int32, s=st.integers(0, 62))
+@example(x=INT32_MIN, s=62)
+@example(x=INT32_MAX, s=62)
+@example(x=INT32_MIN, s=31)
+@example(x=INT32_MIN, s=30)
+@example(x=-1, s=31)
+@example(x=1, s=30)
+@example(x=0, s=62)
+@example(x=-1, s=0)
+def test_lsl_sat32(helpers, x, s):
+    assert helpers.w_lsl_sat32(x, s) == sat32(align(x, 0, s)) == sat32(x * 2**s)
+
+
+@HYP
+@given(data=st.data(), s=st.integers(0, 62))
+def test_lsl64(helpers, data, s):
+    bound = 2 ** (63 - s) - 1  # |x| * 2^s < 2^63
+    x = data.draw(st.one_of(st.integers(-bound, bound), st.sampled_from([bound, -bound, 0, 1, -1])))
+    assert helpers.w_lsl64(x, s) == x * 2**s == align(x, 0, s)
+
+
+@HYP
+@given(x=int32)
+@example(x=INT32_MIN)
+@example(x=INT32_MIN + 1)
+@example(x=INT32_MAX)
+@example(x=0)
+@example(x=-1)
+def test_abs_sat32(helpers, x):
+    assert helpers.w_abs_sat32(x) == model_abs(x)
+
+
+@HYP
+@given(x=int32)
+@example(x=INT32_MIN)
+@example(x=INT32_MAX)
+@example(x=0)
+@example(x=-1)
+@example(x=1)
+def test_sgn_i32(helpers, x):
+    assert helpers.w_sgn_i32(x) == model_sgn(x)
+
+
+@HYP
+@given(x=int32, a=int32, b=int32)
+@example(x=INT32_MIN, a=INT32_MIN, b=INT32_MAX)
+@example(x=INT32_MAX, a=INT32_MIN, b=INT32_MAX)
+@example(x=0, a=0, b=0)
+@example(x=INT32_MIN, a=INT32_MAX, b=INT32_MAX)
+def test_clamp_min_max(helpers, x, a, b):
+    lo, hi = min(a, b), max(a, b)
+    assert helpers.w_clamp_i32(x, lo, hi) == model_clamp(x, lo, hi)
+    assert helpers.w_min_i32(x, a) == min(x, a)
+    assert helpers.w_max_i32(x, a) == max(x, a)
+
+
+# -- the helpers under UBSan on boundary values --------------------------------------------
+def _boundary_cases():
+    """(helper, args) at the edges of each helper's documented domain."""
+    i32 = [INT32_MIN, INT32_MIN + 1, -2, -1, 0, 1, 2, INT32_MAX - 1, INT32_MAX]
+    i64 = [INT64_MIN, INT64_MIN + 1, INT32_MIN - 1, *i32, INT32_MAX + 1, INT64_MAX - 1, INT64_MAX]
+    cases = [("sat32", (x,)) for x in i64]
+    for s in range(1, 63):
+        xs = {RSR_X, -RSR_X, 2**61, -(2**61), 2**s - 1, -(2**s) + 1, 2 ** (s - 1), -(2 ** (s - 1)),
+              2 ** (s - 1) - 1, -(2 ** (s - 1)) - 1, 0, 1, -1, INT32_MIN, INT32_MAX}
+        cases += [("rsr64", (x, s)) for x in sorted(x for x in xs if abs(x) <= RSR_X)]
+    for s in range(0, 63):
+        b = 2 ** (63 - s) - 1
+        cases += [("lsl64", (x, s)) for x in (b, -b, 0, 1, -1)]
+        cases += [("lsl_sat32", (x, s)) for x in i32]
+    pairs = [(INT32_MIN, INT32_MAX), (0, 0), (-1, 1), (INT32_MIN, INT32_MIN), (INT32_MAX, INT32_MAX),
+             (INT32_MIN, 0), (0, INT32_MAX)]
+    cases += [("clamp_i32", (x, lo, hi)) for x in i32 for lo, hi in pairs]
+    cases += [(f, (a, b)) for f in ("min_i32", "max_i32") for a in i32 for b in i32]
+    cases += [(f, (x,)) for f in ("abs_sat32", "sgn_i32") for x in i32]
+    return cases
+
+
+def _model(helper, args):
+    return {
+        "sat32": lambda x: sat32(x),
+        "rsr64": lambda x, s: rshift_round(x, s),
+        "lsl64": lambda x, s: x * 2**s,
+        "lsl_sat32": lambda x, s: sat32(align(x, 0, s)),
+        "clamp_i32": model_clamp,
+        "min_i32": min,
+        "max_i32": max,
+        "abs_sat32": model_abs,
+        "sgn_i32": model_sgn,
+    }[helper](*args)
+
+
+def _c_int(x: int) -> str:
+    # INT64_MIN has no literal
+    return "INT64_MIN" if x == INT64_MIN else f"INT64_C({x})"
+
+
+@pytest.mark.parametrize("opt", ["-O0", "-O2"])
+def test_helpers_ubsan_boundaries(opt, sanitizers, fuzz_drop_dirs, tmp_path):
+    drop = fuzz_drop_dirs("fixed")
+    cases = _boundary_cases()
+    calls = []
+    for k, (helper, args) in enumerate(cases):
+        cargs = ", ".join(
+            f"(unsigned){a}" if (helper in ("rsr64", "lsl64", "lsl_sat32") and j == 1)
+            else (f"v64[{k}][{j}]" if helper in ("sat32", "rsr64", "lsl64") else f"(int32_t)v64[{k}][{j}]")
+            for j, a in enumerate(args))
+        calls.append(f'    printf("%d %" PRId64 "\\n", {k}, (int64_t)asmcgen_{helper}({cargs}));')
+    table = ",\n".join("    {" + ", ".join(_c_int(a) for a in (*args, 0, 0, 0)[:3]) + "}"
+                       for _, args in cases)
+    src = tmp_path / "helpers_ubsan.c"
+    src.write_text(
+        "#include <inttypes.h>\n#include <stdint.h>\n#include <stdio.h>\n#include \"asmcgen_fixed.h\"\n"
+        f"static volatile int64_t v64[{len(cases)}][3] = {{\n{table}\n}};\n"
+        "int main(void)\n{\n" + "\n".join(calls) + "\n    return 0;\n}\n")
+    exe = tmp_path / "helpers_ubsan"
+    cmd = ["gcc", "-std=c99", opt, "-g", "-fsanitize=undefined", "-fno-sanitize-recover=all",
+           "-Wall", "-Wextra", f"-I{drop}", str(src), "-o", str(exe)]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    r = subprocess.run([str(exe)], capture_output=True, text=True, env={**os.environ, **RUN_ENV})
+    assert "runtime error" not in r.stderr and r.stderr == "", r.stderr
+    assert r.returncode == 0
+    got = dict(tuple(map(int, line.split())) for line in r.stdout.splitlines())
+    assert len(got) == len(cases)
+    bad = [(h, a, got[k], _model(h, a)) for k, (h, a) in enumerate(cases) if got[k] != _model(h, a)]
+    assert not bad, bad[:10]
