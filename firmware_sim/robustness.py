@@ -393,6 +393,8 @@ def plot_robustness(result: dict[str, Any], path) -> Path:
     from matplotlib.lines import Line2D
 
     ctrls = result["controllers"]
+    # what "within error" compares with: the set-point with the load-cell trim, else s*F*
+    tgt = "F*" if result["criteria"].get("trim") else "s·F*"
     recs = result["records"]
     crit = result["criteria"]
     fstep = result["force_step_n"]
@@ -428,7 +430,7 @@ def plot_robustness(result: dict[str, Any], path) -> Path:
             ax.set_title(f"{LABELS.get(c, c)}: stable {pr['stable'] * 100:.1f} %, "
                          f"within error {pr['within_error'] * 100:.1f} %", fontsize=10)
             ax.set_xlabel("contact stiffness scale s")
-            ax.set_ylabel(f"|mean F - s·{fstep:g} N| / (s·{fstep:g} N)  [%]")
+            ax.set_ylabel(f"|mean F - {tgt}| / {tgt}  [%]")
             ax.grid(True, which="major", alpha=0.35)
         handles = [Line2D([], [], ls="", marker="o", color=col, label=lab)
                    for col, lab in _CLASS_STYLE.values()]
@@ -473,7 +475,7 @@ def plot_robustness(result: dict[str, Any], path) -> Path:
         # pass rates
         ax = axes[1][2]
         kinds = (("stable", "stable", "tab:blue"),
-                 ("within_error", f"within {tol_pct:g} % of s·F*", "tab:green"),
+                 ("within_error", f"within {tol_pct:g} % of {tgt}", "tab:green"),
                  ("within_error_raw", f"within {tol_pct:g} % of {fstep:g} N", "0.55"))
         x = np.arange(len(ctrls))
         w = 0.26
@@ -498,7 +500,7 @@ def plot_robustness(result: dict[str, Any], path) -> Path:
                      f"{dist}\n"
                      f"stable: finite, |F| < {crit['bound_n']:g} N, p-p last "
                      f"{crit['settle_window_s']:g} s < {crit['settle_band_n']:g} N;  within "
-                     f"error: |mean F - s·F*| ≤ {tol_pct:g} % of s·F* for t ≥ "
+                     f"error: |mean F - {tgt}| ≤ {tol_pct:g} % of {tgt} for t ≥ "
                      f"{crit['steady_state_from_s']:g} s", fontsize=10)
         fig.tight_layout(rect=(0, 0, 1, 0.95))
         buf = io.BytesIO()
