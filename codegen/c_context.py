@@ -12,6 +12,7 @@ from typing import Any, Mapping
 import sympy as sp
 
 from codegen.c_printer import NUMERIC_TYPES, PRINTERS, c_float_literal
+from codegen.derive_control import FLAG_BITS
 from codegen.discrete import DiscreteSystem
 
 C_IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
@@ -96,8 +97,15 @@ def controller_context(system: DiscreteSystem, param_values: Mapping[str, float]
 
     locals_: list[dict[str, str]] = []
     flag_names = {f.name for f in system.flags}
+    bool_names: set[str] = set(flag_names)
     for sym, expr in system.step:
-        local_type = "bool" if sym.name in flag_names else ctype
+        if isinstance(expr, sp.Symbol):  # a Symbol is a SymPy Boolean too: look at its name
+            is_bool = sym.name in flag_names or expr.name in bool_names
+        else:
+            is_bool = sym.name in flag_names or isinstance(expr, sp.logic.boolalg.Boolean)
+        if is_bool:
+            bool_names.add(sym.name)
+        local_type = "bool" if is_bool else ctype
         text = printer.doprint(expr)
         printer.symbol_map[sym.name] = sym.name  # later assignments read the local
         locals_.append({"ctype": local_type, "name": check_identifier(sym.name, "local"),
@@ -124,7 +132,8 @@ def controller_context(system: DiscreteSystem, param_values: Mapping[str, float]
         "numeric": numeric,
         "inputs": [{"name": s.name, "unit": s.unit, "doc": s.doc} for s in system.inputs],
         "outputs": outputs,
-        "flags": [{"name": strip(s.name), "local": s.name, "doc": s.doc} for s in system.flags],
+        "flags": [{"name": strip(s.name), "local": s.name, "doc": s.doc,
+                   "bit": FLAG_BITS[strip(s.name)]} for s in system.flags],
         "states": [{"name": s.name, "unit": s.unit, "doc": s.doc, "next": f"{s.name}_next"}
                    for s in system.states],
         "params": params,

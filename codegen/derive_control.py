@@ -56,6 +56,9 @@ P = {
     "ki": Param("ki", "N*m/(rad*s)", "integral gain"),
     "kd": Param("kd", "N*m*s/rad", "derivative gain (on the speed error)"),
     "k_trim": Param("k_trim", "1/s", "integral gain of the load-cell trim"),
+    "jump_max": Param("jump_max", "rad", "largest encoder change per sample accepted"),
+    "stuck_angle": Param("stuck_angle", "rad",
+                         "angle the axis may move with an unchanged load-cell reading"),
     "trim_max": Param("trim_max", "rad", "bound of the load-cell trim"),
 }
 S = {name: _sym(name) for name in P}
@@ -65,6 +68,13 @@ r, k_lin, wn, lam = S["lead_over_2pi"], S["force_per_rad"], S["wn"], S["lam"]
 # Held outputs: the state update reads what the step applied.
 y_torque = _sym("y_torque")
 y_saturated = sp.Symbol("y_saturated")
+y_encoder_fault = sp.Symbol("y_encoder_fault")
+y_load_cell_fault = sp.Symbol("y_load_cell_fault")
+
+# Status flags of every controller, in bit order of asmcgen_status.h.
+FLAG_BITS = {"saturated": "ASMCGEN_STATUS_SATURATED",
+             "encoder_fault": "ASMCGEN_STATUS_ENCODER_FAULT",
+             "load_cell_fault": "ASMCGEN_STATUS_LOAD_CELL_FAULT"}
 
 
 def _output(name: str) -> str:
@@ -78,11 +88,12 @@ def _prefilter() -> tuple[list[tuple[str, sp.Expr]], list[StateLaw]]:
     inter = [("theta_ref", force_ref / k_lin)]
     states = [
         StateLaw(Signal("pf_pos", "rad", "prefiltered angle reference theta_d"), vel, theta,
-                 block="prefilter"),
-        StateLaw(Signal("pf_vel", "rad/s", "theta_d'"), acc, omega, block="prefilter"),
+                 block="prefilter", freeze=y_encoder_fault),
+        StateLaw(Signal("pf_vel", "rad/s", "theta_d'"), acc, omega, block="prefilter",
+                 freeze=y_encoder_fault),
         StateLaw(Signal("pf_acc", "rad/s^2", "theta_d''"),
                  wn**3 * (theta_ref - pos) - 3 * wn**2 * vel - 3 * wn * acc, sp.S.Zero,
-                 block="prefilter"),
+                 block="prefilter", freeze=y_encoder_fault),
     ]
     return inter, states
 
@@ -93,16 +104,45 @@ def _tracking(trim: bool) -> list[tuple[str, sp.Expr]]:
     return [("theta_d", theta_d), ("e", _sym("theta_d") - theta), ("e_dot", _sym("pf_vel") - omega)]
 
 
+def _supervisor() -> tuple[list[StateLaw], sp.Basic, sp.Basic]:
+    """Sampled-data fault detection shared by every controller.
+
+    - encoder jump: |theta - theta_prev| > jump_max, theta_prev the last accepted angle. The
+      step then commands zero torque and holds every state, theta_prev included, so a
+      one-sample glitch recovers at the next sample and a lasting jump keeps the torque at zero
+      until the next reset.
+    - load cell stuck or dropped out: the reading has not changed while the axis moved by more
+      than stuck_angle since it last changed. The trim is then held.
+    """
+    th_prev, f_prev, anchor = _sym("th_prev"), _sym("f_prev"), _sym("anchor")
+    encoder = sp.StrictGreaterThan(sp.Abs(theta - th_prev), S["jump_max"])
+    unchanged = sp.Eq(force, f_prev)
+    load_cell = sp.And(unchanged, sp.StrictGreaterThan(sp.Abs(theta - anchor), S["stuck_angle"]))
+    states = [
+        StateLaw(Signal("th_prev", "rad", "last accepted encoder angle"), sp.S.Zero, theta,
+                 discrete=sp.Piecewise((th_prev, y_encoder_fault), (theta, True))),
+        StateLaw(Signal("f_prev", "N", "previous load-cell reading"), sp.S.Zero, force,
+                 discrete=force),
+        StateLaw(Signal("anchor", "rad", "angle at the last change of the load-cell reading"),
+                 sp.S.Zero, theta, discrete=sp.Piecewise((anchor, unchanged), (theta, True))),
+    ]
+    return states, encoder, load_cell
+
+
 def _trim_state() -> StateLaw:
     """trim' = k_trim (theta_d_prefilter - F_meas / (K_c b/2pi)): integral of the force error
     in angle units; frozen while the torque saturates, kept within +-trim_max."""
     return StateLaw(Signal("trim", "rad", "load-cell trim of the angle reference"),
                     S["k_trim"] * (_sym("pf_pos") - force / k_lin), sp.S.Zero,
-                    freeze=y_saturated, clamp=(-S["trim_max"], S["trim_max"]))
+                    freeze=sp.Or(y_saturated, y_encoder_fault, y_load_cell_fault),
+                    clamp=(-S["trim_max"], S["trim_max"]))
 
 
 def _saturation(u_raw: sp.Expr) -> tuple[sp.Expr, sp.Basic]:
-    return sp.Min(sp.Max(u_raw, -Tmax), Tmax), sp.StrictGreaterThan(sp.Abs(u_raw), Tmax)
+    """Torque command clipped to +-Tmax, zero on an encoder fault; and whether it clipped."""
+    clipped = sp.Min(sp.Max(u_raw, -Tmax), Tmax)
+    return (sp.Piecewise((sp.S.Zero, y_encoder_fault), (clipped, True)),
+            sp.StrictGreaterThan(sp.Abs(u_raw), Tmax))
 
 
 def _law(name: str, trim: bool = False) -> ContinuousLaw:
@@ -111,8 +151,11 @@ def _law(name: str, trim: bool = False) -> ContinuousLaw:
     if trim:
         pf_states = pf_states + [_trim_state()]
     e, e_dot = _sym("e"), _sym("e_dot")
-    common = ["Ts", "torque_limit", "force_per_rad", "wn"] + (["k_trim", "trim_max"] if trim else [])
-    flag = (Signal("saturated", "", "the torque command hit the limit this step"),)
+    common = (["Ts", "torque_limit", "force_per_rad", "wn", "jump_max", "stuck_angle"]
+              + (["k_trim", "trim_max"] if trim else []))
+    sup_states, encoder, load_cell = _supervisor()
+    pf_states = pf_states + sup_states
+    held = sp.Or(y_saturated, y_encoder_fault)  # integrators and adaptation hold
 
     if name == "pid":
         xi = _sym("xi")
@@ -121,7 +164,7 @@ def _law(name: str, trim: bool = False) -> ContinuousLaw:
         torque, sat = _saturation(_sym("u_raw"))
         states = pf_states + [
             StateLaw(Signal("xi", "N*m", "integral term Ki*int(e)"), S["ki"] * e,
-                     r * force, freeze=y_saturated),
+                     r * force, freeze=held),
         ]
         outputs = [(Signal("torque", "N*m", "torque command, saturated"), torque),
                    (Signal("theta_d", "rad", "angle reference"), _sym("theta_d")),
@@ -135,7 +178,7 @@ def _law(name: str, trim: bool = False) -> ContinuousLaw:
         u_eq = A * (_sym("pf_acc") + 2 * lam * e_dot + lam**2 * e) + B * omega
         inter += [("u_eq", u_eq)]
         ie_law = StateLaw(Signal("ie", "rad*s", "integral of the angle error"), e, sp.S.Zero,
-                          freeze=y_saturated)
+                          freeze=held)
         if name == "smc":
             inter += [("u_raw", _sym("u_eq") + S["k_sw"] * sp.sign(s))]
             states = pf_states + [ie_law]
@@ -156,9 +199,9 @@ def _law(name: str, trim: bool = False) -> ContinuousLaw:
                 # (30) with theta' where the paper prints theta'': z' = -L Td_hat + L (u - B w)
                 StateLaw(Signal("z", "N*m", "observer auxiliary variable"),
                          -L * (z - L * A * omega) + L * (y_torque - B * omega),
-                         L * A * omega + r * force, block="observer"),
+                         L * A * omega + r * force, block="observer", freeze=y_encoder_fault),
                 StateLaw(Signal("k", "N*m", "adaptive switching gain"), k_dot, S["gain_init"],
-                         freeze=y_saturated, clamp=(S["adapt_eta"], S["gain_max"])),
+                         freeze=held, clamp=(S["adapt_eta"], S["gain_max"])),
             ]
             extra_out = [(Signal("k", "N*m", "switching gain used this step"), k),
                          (Signal("td_hat", "N*m", "disturbance estimate"), _sym("td_hat"))]
@@ -179,7 +222,13 @@ def _law(name: str, trim: bool = False) -> ContinuousLaw:
         params=tuple(P[p] for p in params),
         intermediates=tuple(inter),
         outputs=tuple((Signal(_output(sig.name), sig.unit, sig.doc), ex) for sig, ex in outputs),
-        flags=tuple((Signal(_output(sig.name), sig.unit, sig.doc), sat) for sig in flag),
+        flags=(  # in evaluation order: saturation is not reported on an encoder fault
+            (Signal("y_encoder_fault", "", "encoder jump: torque 0, states held"), encoder),
+            (Signal("y_load_cell_fault", "", "load cell stuck or dropped out: trim held"),
+             load_cell),
+            (Signal("y_saturated", "", "the torque command hit the limit this step"),
+             sp.And(sat, sp.Not(y_encoder_fault))),
+        ),
         states=tuple(states),
     )
 
@@ -212,6 +261,8 @@ def param_values(name: str, params: Params) -> dict[str, float]:
         "kp": params["pid.kp_nm_per_rad"], "ki": params["pid.ki_nm_per_rad_s"],
         "kd": params["pid.kd_nm_s_per_rad"], "k_sw": params["smc.switching_gain_nm"],
         "k_trim": params["trim.gain_rad_s"], "trim_max": params["trim.max_rad"],
+        "jump_max": params["faults.encoder_jump_max_rad"],
+        "stuck_angle": params["faults.load_cell_stuck_angle_rad"],
     }
     values = dict(values)
     if name == "smc":

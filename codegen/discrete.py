@@ -59,6 +59,7 @@ class StateLaw:
     freeze: sp.Basic = sp.false  # keep the value while this holds
     clamp: tuple[sp.Expr, sp.Expr] | None = None
     block: str = ""  # states of one linear block are discretised together
+    discrete: sp.Basic | None = None  # a sampled-data state: its next value, not a derivative
 
 
 @dataclass(frozen=True)
@@ -235,6 +236,9 @@ def _discretise_states(law: ContinuousLaw, Ts: sp.Symbol, method: str) -> dict[s
     nxt: dict[str, sp.Expr] = {}
     blocks: dict[str, list[StateLaw]] = {}
     for s in law.states:
+        if s.discrete is not None:
+            nxt[s.signal.name] = s.discrete
+            continue
         blocks.setdefault(s.block or s.signal.name, []).append(s)
     for members in blocks.values():
         syms = [states[s.signal.name] for s in members]
@@ -268,11 +272,12 @@ def discretise(law: ContinuousLaw, method: str, sample_time_s: float,
     params = {sp.Symbol(p.name, real=True) for p in law.params}
     hoist = _Hoister(params)
 
+    # Flags first (the outputs may depend on them: zero torque on a fault), then outputs.
     named: list[tuple[sp.Symbol, sp.Basic]] = []
-    for sig, expr in law.outputs:
-        named.append((sp.Symbol(sig.name, real=True), expr))
     for sig, cond in law.flags:
         named.append((sp.Symbol(sig.name), cond))
+    for sig, expr in law.outputs:
+        named.append((sp.Symbol(sig.name, real=True), expr))
     raw_next = _discretise_states(law, Ts, method)
     for s in law.states:
         x = sp.Symbol(s.signal.name, real=True)
@@ -299,8 +304,7 @@ def discretise(law: ContinuousLaw, method: str, sample_time_s: float,
     # outputs are assigned first and the state updates read them.
     repl, reduced = sp.cse([e for _, e in hoisted],
                            symbols=sp.numbered_symbols("w", real=True), order="canonical")
-    step: list[tuple[sp.Symbol, sp.Basic]] = list(repl)
-    step += [(sym, e) for (sym, _), e in zip(hoisted, reduced)]
+    step = _dependency_order(list(repl) + [(sym, e) for (sym, _), e in zip(hoisted, reduced)])
 
     reset = [(sp.Symbol(s.signal.name, real=True), hoist(expand_all(s.reset))) for s in law.states]
     return DiscreteSystem(
@@ -310,6 +314,24 @@ def discretise(law: ContinuousLaw, method: str, sample_time_s: float,
         params=law.params, coefficients=tuple(hoist.order), step=tuple(step),
         reset=tuple(reset), continuous=law,
     )
+
+
+def _dependency_order(assignments: list[tuple[sp.Symbol, sp.Basic]]) -> list[tuple[sp.Symbol, sp.Basic]]:
+    """Every assignment after those it reads (shared subexpressions may read flags); otherwise
+    the given order."""
+    assigned = {sym for sym, _ in assignments}
+    done: set[sp.Symbol] = set()
+    out: list[tuple[sp.Symbol, sp.Basic]] = []
+    pending = list(assignments)
+    while pending:
+        for i, (sym, expr) in enumerate(pending):
+            if (expr.free_symbols & assigned) <= done:
+                out.append(pending.pop(i))
+                done.add(sym)
+                break
+        else:
+            raise ValueError("circular assignments: " + ", ".join(s.name for s, _ in pending))
+    return out
 
 
 def used_symbols(system: DiscreteSystem) -> set[str]:

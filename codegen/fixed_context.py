@@ -5,6 +5,7 @@ import re
 from typing import Any
 
 from codegen.c_context import check_identifier
+from codegen.derive_control import FLAG_BITS
 from codegen.fixed_point import FixedProgram, Node, format_name
 
 
@@ -57,6 +58,14 @@ def _statement(n: Node, by_id: dict[str, Node]) -> str:
     if n.op == "gt":
         a, b = (g(x) for x in n.args)
         return f"const bool {n.id} = {_aligned32(a, n.acc_frac)} > {_aligned32(b, n.acc_frac)};"
+    if n.op == "eq":
+        a, b = (g(x) for x in n.args)
+        return f"const bool {n.id} = {_aligned32(a, n.acc_frac)} == {_aligned32(b, n.acc_frac)};"
+    if n.op in ("and", "or"):
+        joiner = " && " if n.op == "and" else " || "
+        return f"const bool {n.id} = " + joiner.join(_ref(g(x)) for x in n.args) + ";"
+    if n.op == "not":
+        return f"const bool {n.id} = !{_ref(g(n.args[0]))};"
     if n.op == "select":
         c, a, b = (g(x) for x in n.args)
         return (f"const int32_t {n.id} = {_ref(c)} ? {_aligned32(a, n.frac)} : "
@@ -106,7 +115,7 @@ def fixed_controller_context(prog: FixedProgram, doc: str, method: str,
         "reset_inputs": used_in(reset_text),
         "step_inputs": used_in(step_text),
         "reset_uses_params": "p->" in reset_text,
-        "flag": prog.flag,
+        "flags": [{"name": k, "node": v, "bit": FLAG_BITS[k]} for k, v in prog.flags.items()],
         "sample_time_s": sample_time_s,
         "sample_time_literal": f"{sample_time_s!r}",
         "margin_pct": prog.margin * 100,

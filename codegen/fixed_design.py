@@ -8,8 +8,8 @@ import sympy as sp
 
 from codegen.derive_control import param_values, system_for
 from codegen.envelope import simulated_envelope
-from codegen.fixed_point import (FixedProgram, Interval, build_program, check_increments,
-                                 explain_text)
+from codegen.fixed_point import (FixedProgram, Interval, _strip_freeze, build_program,
+                                 check_increments, explain_text)
 from codegen.params import Params
 
 
@@ -48,7 +48,7 @@ def meaningful_increments(params: Params, name: str) -> dict[str, float]:
     inc = {"ie": ts * q, "xi": ts * values.get("ki", 0.0) * q}
     if name == "asmc_dob":
         inc["k"] = ts * min(values["adapt_eta"], values["adapt_rate"] * values["adapt_eps"])
-        z_next = dict((s.name, e) for s, e in system.step)["z_next"]
+        z_next = _strip_freeze(dict((s.name, e) for s, e in system.step)["z_next"], "z")
         c_omega = z_next.coeff(sp.Symbol("omega", real=True))
         inc["z"] = abs(float(c_omega.subs({sp.Symbol(k, real=True): v for k, v in known.items()}))) * q / ts
     states = {s.name for s in system.states}

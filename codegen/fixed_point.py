@@ -182,7 +182,7 @@ class FixedProgram:
     step: list[Node]
     reset: list[Node]
     outputs: list[dict[str, Any]]  # name, node, frac
-    flag: str  # node id of the saturation flag
+    flags: dict[str, str]  # flag name (saturated, encoder_fault, ...) -> node id
     next_state: dict[str, str]  # state -> node id
     reset_state: dict[str, str]
     explain: list[dict[str, Any]] = field(default_factory=list)
@@ -324,14 +324,23 @@ class _Lowering:
         self.memo[key] = nid
         return nid
 
-    def compare(self, a: str, b: str) -> str:
-        """a > b."""
-        key = ("gt", a, b)
+    def compare(self, a: str, b: str, op: str = "gt") -> str:
+        """a > b (op "gt") or a == b (op "eq"), both at the coarser of their formats."""
+        key = (op, a, b)
         if key in self.memo:
             return self.memo[key]
         frac, err = self._aligned((a, b))
-        nid = self.add(Node(self.new_id(), "gt", None, None, 0.0, args=(a, b),
+        nid = self.add(Node(self.new_id(), op, None, None, 0.0, args=(a, b),
                             acc_frac=frac, threshold=self.n(a).err + self.n(b).err))
+        self.memo[key] = nid
+        return nid
+
+    def logic(self, op: str, args: Sequence[str]) -> str:
+        """Boolean and / or / not of boolean nodes."""
+        key = (op, tuple(args))
+        if key in self.memo:
+            return self.memo[key]
+        nid = self.add(Node(self.new_id(), op, None, None, 0.0, args=tuple(args)))
         self.memo[key] = nid
         return nid
 
@@ -378,10 +387,18 @@ class _Lowering:
             for e, c in reversed(expr.args[:-1]):
                 out = self.select(self.lower(c), self.lower(e), out)
             return out
+        if isinstance(expr, (sp.And, sp.Or)):
+            return self.logic("and" if isinstance(expr, sp.And) else "or",
+                              [self.lower(a) for a in sorted(expr.args, key=sp.default_sort_key)])
+        if isinstance(expr, sp.Not):
+            return self.logic("not", [self.lower(expr.args[0])])
         if isinstance(expr, sp.core.relational.StrictGreaterThan):
             nid = self.compare(self.lower(expr.lhs), self.lower(expr.rhs))
         elif isinstance(expr, sp.core.relational.StrictLessThan):
             nid = self.compare(self.lower(expr.rhs), self.lower(expr.lhs))
+        elif isinstance(expr, sp.Eq):
+            a, b = sorted((expr.lhs, expr.rhs), key=sp.default_sort_key)
+            nid = self.compare(self.lower(a), self.lower(b), op="eq")
         else:
             raise ValueError(f"no fixed-point rule for {expr}")
         self.n(nid).label = self.n(nid).label or sp.sstr(expr)
@@ -565,7 +582,7 @@ def build_program(system: DiscreteSystem, values: Mapping[str, float],
         nid = low.add(Node(f"st->{s['name']}", "state", s["frac"], s["range"],
                            err=2.0 ** -(s["frac"] + 1), name=s["name"]))
         low.symbols[s["name"]] = nid
-    outputs, next_state, flag = [], {}, ""
+    outputs, next_state, flags = [], {}, {}
     out_names = {o.name for o in system.outputs}
     flag_names = {f.name for f in system.flags}
     for sym, expr in system.step:
@@ -579,7 +596,7 @@ def build_program(system: DiscreteSystem, values: Mapping[str, float],
             if name in out_names:
                 outputs.append({"name": name[2:], "node": nid})
             if name in flag_names:
-                flag = nid
+                flags[name[2:]] = nid
         low.symbols[name] = nid
     step_nodes = low.nodes
 
@@ -593,10 +610,10 @@ def build_program(system: DiscreteSystem, values: Mapping[str, float],
         else:
             nid = rlow.lower_at(expr, frac)
         reset_state[sym.name] = nid
-    step_roots = [o["node"] for o in outputs] + list(next_state.values()) + [flag]
+    step_roots = [o["node"] for o in outputs] + list(next_state.values()) + list(flags.values())
     prog = FixedProgram(system.name, margin, inputs, states, list(params.values()),
                         _live(step_nodes, step_roots), _live(rlow.nodes, reset_state.values()),
-                        [], flag, next_state, reset_state)
+                        [], flags, next_state, reset_state)
     prog.index()
     for o in outputs:
         node = prog.node(o["node"])
@@ -671,7 +688,7 @@ def _explain(prog: FixedProgram) -> list[dict[str, Any]]:
         rows.append({"signal": f"out.{o['name']}", "range": o["range"], "frac": o["frac"],
                      "error": o["error"], "source": "interval arithmetic"})
     for n in prog.step:
-        if n.op in ("sgn", "gt"):
+        if n.op in ("sgn", "gt", "eq"):
             rows.append({"signal": f"switch {n.label}", "range": None, "frac": None,
                          "error": n.threshold, "source": "branch may differ within this"})
     return rows

@@ -264,7 +264,7 @@ def manifest(ctx: dict[str, Any], files: Sequence[str]) -> dict[str, Any]:
         "headers": sorted(f for f in files if f.endswith(".h")),
         "inputs_sha256": drop["inputs_sha256"],
         "status_bits": {"saturated": 1, "input_fault": 2, "not_ready": 4, "numeric_fault": 8,
-                        "input_range": 16},
+                        "input_range": 16, "encoder_fault": 32, "load_cell_fault": 64},
         "controllers": controllers,
         "plant": drop["plant"],
         **({"schedule": {"plies": len(ctx["schedule"]["rows"]), "source": "asmcgen_schedule.c",

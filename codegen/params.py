@@ -149,6 +149,10 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         "force_max_n": Spec("float", -1e6, 1e6),
         "margin_pct": _nonneg(400.0),
     },
+    "faults": {
+        "encoder_jump_max_rad": _pos(1e3),
+        "load_cell_stuck_angle_rad": _pos(1e3),
+    },
     "trim": {
         "enabled": _int(0, 1),
         "gain_rad_s": _nonneg(1e4),

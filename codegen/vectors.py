@@ -116,6 +116,16 @@ class AmbiguityCheck:
         return worst
 
 
+def _supervisor_state(rng, theta, force):
+    """Fault-supervisor states: mostly consistent with the inputs, sometimes an encoder jump or
+    an unchanged load-cell reading with the axis moved."""
+    jump = rng.random() < 0.1
+    stuck = rng.random() < 0.1
+    return {"th_prev": theta + (rng.choice([-1.0, 1.0]) * 0.5 if jump else rng.normal(0, 0.01)),
+            "f_prev": force if stuck else force + rng.normal(0, 1.0),
+            "anchor": theta + (rng.choice([-0.1, 0.1]) if rng.random() < 0.5 else rng.normal(0, 0.005))}
+
+
 def _random_case(rng: np.random.Generator, force_per_rad: float) -> tuple[dict, dict]:
     far = rng.random() < 0.25
     spread = 1.0 if far else 0.002
@@ -125,7 +135,7 @@ def _random_case(rng: np.random.Generator, force_per_rad: float) -> tuple[dict, 
               "force": rng.uniform(0.0, 600.0)}
     state = {"pf_pos": theta + rng.normal(0.0, spread),
              "pf_vel": omega + rng.normal(0.0, 10.0 * spread), "pf_acc": rng.normal(0.0, 5.0),
-             "ie": rng.normal(0.0, 1e-4), "xi": rng.normal(0.0, 1.0), "trim": rng.normal(0.0, 0.05),
+             "ie": rng.normal(0.0, 1e-4), "xi": rng.normal(0.0, 1.0), "trim": rng.normal(0.0, 0.05), **_supervisor_state(rng, theta, inputs["force"]),
              "z": rng.normal(0.0, 0.5) + 3.0 * omega,
              "k": float(rng.choice([0.01, 0.02, rng.uniform(0.01, 1.0)]))}
     return inputs, state

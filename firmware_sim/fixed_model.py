@@ -11,9 +11,12 @@ import math
 from typing import Mapping
 
 from codegen.fixed_point import INT32_MAX, INT32_MIN, FixedProgram, Node
-from firmware_sim.reference import STATUS_NOT_READY, STATUS_SATURATED, Output
+from firmware_sim.reference import (STATUS_ENCODER_FAULT, STATUS_LOAD_CELL_FAULT,
+                                    STATUS_NOT_READY, STATUS_SATURATED, Output)
 
 STATUS_INPUT_RANGE = 1 << 4  # an input was outside its declared range and was clamped
+FLAG_STATUS = {"saturated": STATUS_SATURATED, "encoder_fault": STATUS_ENCODER_FAULT,
+               "load_cell_fault": STATUS_LOAD_CELL_FAULT}
 
 
 def sat32(x: int) -> int:
@@ -100,6 +103,17 @@ class FixedModel:
                 v[n.id] = a > b
                 diff = abs(v[n.args[0]] / 2.0 ** frac[n.args[0]] - v[n.args[1]] / 2.0 ** frac[n.args[1]])
                 near |= diff <= n.threshold
+            elif op == "eq":
+                a, b = (align(v[x], frac[x], n.acc_frac) for x in n.args)
+                v[n.id] = a == b
+                diff = abs(v[n.args[0]] / 2.0 ** frac[n.args[0]] - v[n.args[1]] / 2.0 ** frac[n.args[1]])
+                near |= diff <= n.threshold
+            elif op == "and":
+                v[n.id] = all(v[x] for x in n.args)
+            elif op == "or":
+                v[n.id] = any(v[x] for x in n.args)
+            elif op == "not":
+                v[n.id] = not v[n.args[0]]
             elif op == "select":
                 c, a, b = n.args
                 pick = a if v[c] else b
@@ -123,8 +137,9 @@ class FixedModel:
         v, status = self._eval(self.prog.step, raw_inputs)
         for s, nid in self.prog.next_state.items():
             self.state[s] = v[nid]
-        if v[self.prog.flag]:
-            status |= STATUS_SATURATED
+        for name, nid in self.prog.flags.items():
+            if v[nid]:
+                status |= FLAG_STATUS[name]
         return {o["name"]: v[o["node"]] for o in self.prog.outputs}, status
 
     # -- physical interface (the closed loop) -------------------------------------------

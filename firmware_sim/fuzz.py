@@ -12,7 +12,9 @@ what the drop promises (README, "The C source drop" and "Fixed point"):
 - fixed drop: ``ASMCGEN_STATUS_INPUT_RANGE`` exactly when an input is outside its declared raw
   range; ``|torque| <=`` the raw torque limit;
 - both: a step before a successful reset gives exactly ``ASMCGEN_STATUS_NOT_READY`` and zero
-  outputs; ``ASMCGEN_STATUS_SATURATED`` comes with ``|torque| ==`` the limit; no other bit.
+  outputs; ``ASMCGEN_STATUS_SATURATED`` comes with ``|torque| ==`` the limit;
+  ``ASMCGEN_STATUS_ENCODER_FAULT`` with zero torque and never with SATURATED;
+  ``ASMCGEN_STATUS_LOAD_CELL_FAULT`` may come with any of them; no other bit.
 
 The limits and ranges are computed here in Python and passed as ``-D`` macros (the driver has
 no number of its own): the torque limit from ``params["drive.torque_limit_nm"]`` (raw for the
@@ -813,8 +815,13 @@ def _controller_loop(name: str, c: Mapping[str, Any], fixed: bool, sample_time: 
     if fixed:
         fail("((status & ASMCGEN_STATUS_INPUT_RANGE) != 0u) != (bad != 0)",
              "INPUT_RANGE must be set exactly when an input is outside its declared range")
-        fail("(status & ~(uint32_t)(ASMCGEN_STATUS_SATURATED | ASMCGEN_STATUS_INPUT_RANGE)) != 0u",
-             "unexpected status bit (fixed point: only SATURATED and INPUT_RANGE)")
+        fail("(status & ~(uint32_t)(ASMCGEN_STATUS_SATURATED | ASMCGEN_STATUS_INPUT_RANGE"
+             " | ASMCGEN_STATUS_ENCODER_FAULT | ASMCGEN_STATUS_LOAD_CELL_FAULT)) != 0u",
+             "unexpected status bit (fixed point: SATURATED, INPUT_RANGE, ENCODER_FAULT, "
+             "LOAD_CELL_FAULT)")
+        fail("(status & ASMCGEN_STATUS_ENCODER_FAULT) && (out.torque != 0 || "
+             "(status & ASMCGEN_STATUS_SATURATED))",
+             "ENCODER_FAULT must command zero torque and not report SATURATED")
         fail(f"fz_abs64((int64_t)out.torque) > (int64_t){limit}",
              "|torque| above the torque limit")
         fail(f"(status & ASMCGEN_STATUS_SATURATED) && fz_abs64((int64_t)out.torque) != (int64_t){limit}",
@@ -827,8 +834,13 @@ def _controller_loop(name: str, c: Mapping[str, Any], fixed: bool, sample_time: 
         a("        if (status & ASMCGEN_STATUS_NUMERIC_FAULT) {")
         held("NUMERIC_FAULT")
         a("        }")
-        fail("(status & ~(uint32_t)ASMCGEN_STATUS_SATURATED) != 0u",
-             "unexpected status bit for finite inputs (only SATURATED or NUMERIC_FAULT)")
+        fail("(status & ~(uint32_t)(ASMCGEN_STATUS_SATURATED | ASMCGEN_STATUS_ENCODER_FAULT"
+             " | ASMCGEN_STATUS_LOAD_CELL_FAULT)) != 0u",
+             "unexpected status bit for finite inputs (SATURATED, ENCODER_FAULT, "
+             "LOAD_CELL_FAULT or NUMERIC_FAULT)")
+        fail("(status & ASMCGEN_STATUS_ENCODER_FAULT) && (out.torque != 0 || "
+             "(status & ASMCGEN_STATUS_SATURATED))",
+             "ENCODER_FAULT must command zero torque and not report SATURATED")
         fail(f"!{name}_outputs_finite(&out)", "non-finite output without NUMERIC_FAULT")
         fail(f"fz_fabs((double)out.torque) > {limit}", "|torque| above the torque limit")
         fail(f"(status & ASMCGEN_STATUS_SATURATED) && fz_fabs((double)out.torque) != {limit}",

@@ -28,6 +28,8 @@ STATUS_SATURATED = 1 << 0  # the torque command was clipped to +-torque_limit th
 STATUS_INPUT_FAULT = 1 << 1  # an input was NaN or infinite: torque 0, state held
 STATUS_NOT_READY = 1 << 2  # step before a successful reset: torque 0
 STATUS_NUMERIC_FAULT = 1 << 3  # the step produced a non-finite value: torque 0, state held
+STATUS_ENCODER_FAULT = 1 << 5  # the angle jumped: torque 0, every state held
+STATUS_LOAD_CELL_FAULT = 1 << 6  # the load-cell reading is stuck: the trim is held
 
 
 @dataclass(frozen=True)
@@ -100,11 +102,17 @@ class _Base:
         self.k_trim = params["trim.gain_rad_s"]
         self.trim_max = params["trim.max_rad"]
         self.trim = 0.0  # rad, load-cell trim of the angle reference
+        f = params.section("faults")
+        self.jump_max = f["encoder_jump_max_rad"]
+        self.stuck_angle = f["load_cell_stuck_angle_rad"]
+        self.th_prev = self.f_prev = self.anchor = 0.0  # fault supervisor
+        self._enc = self._lc = False
         self.ready = False  # init state: step outputs STATUS_NOT_READY until a reset
 
     @property
     def STATE(self) -> tuple[str, ...]:
-        return ("pf_pos", "pf_vel", "pf_acc") + (("trim",) if self.trim_on else ()) + self.OWN_STATE
+        return (("pf_pos", "pf_vel", "pf_acc") + (("trim",) if self.trim_on else ())
+                + ("th_prev", "f_prev", "anchor") + self.OWN_STATE)
 
     def reset(self, theta: float, omega: float, force_ref: float, force: float) -> None:
         """Bumpless start from the present measurements. Non-finite inputs, or a start state
@@ -114,6 +122,7 @@ class _Base:
             saved = self._state_tuple()
             self.pf = (theta, omega, 0.0)  # theta_d starts where the axis is: no bump
             self.trim = 0.0
+            self.th_prev, self.f_prev, self.anchor = theta, force, theta
             self._reset(theta, omega, force_ref, force)
             if not _finite(*self._state_tuple()):  # finite inputs, non-finite start: not ready
                 self._set_state_tuple(saved)
@@ -126,7 +135,16 @@ class _Base:
         if not _finite(theta, omega, force_ref, force):
             return _fault(STATUS_INPUT_FAULT)
         saved = self._state_tuple()
+        # fault supervisor: an encoder jump holds everything and commands zero torque; a stuck
+        # load cell (reading unchanged while the axis moved) holds the trim
+        self._enc = abs(theta - self.th_prev) > self.jump_max
+        self._lc = force == self.f_prev and abs(theta - self.anchor) > self.stuck_angle
         out = self._step(theta, omega, force_ref, force)
+        if not self._enc:
+            self.th_prev = theta
+        if force != self.f_prev:
+            self.anchor = theta
+        self.f_prev = force
         if not (_finite(out.torque, out.theta_d, out.error) and _finite(*self._state_tuple())
                 and all(math.isnan(v) or math.isfinite(v) for v in (out.s, out.k, out.td_hat))):
             self._set_state_tuple(saved)
@@ -142,14 +160,16 @@ class _Base:
         self.ready = True
 
     def _state_tuple(self) -> tuple[float, ...]:
-        return (*self.pf, *((self.trim,) if self.trim_on else ()), *self._own())
+        return (*self.pf, *((self.trim,) if self.trim_on else ()),
+                self.th_prev, self.f_prev, self.anchor, *self._own())
 
     def _set_state_tuple(self, values: tuple[float, ...]) -> None:
         self.pf = tuple(values[:3])
         rest = values[3:]
         if self.trim_on:
             self.trim, rest = rest[0], rest[1:]
-        self._set_own(rest)
+        self.th_prev, self.f_prev, self.anchor = rest[:3]
+        self._set_own(rest[3:])
 
     def _own(self) -> tuple[float, ...]:
         raise NotImplementedError
@@ -164,18 +184,30 @@ class _Base:
 
     def _advance_reference(self, force_ref: float, force: float, saturated: bool) -> None:
         """Next prefilter state, and the trim: the force error in angle units integrated,
-        frozen while saturated, kept within +-trim_max."""
-        if self.trim_on and not saturated:
+        frozen while saturated or the load cell is stuck, kept within +-trim_max. Both are
+        held on an encoder fault."""
+        if self._enc:
+            return
+        if self.trim_on and not saturated and not self._lc:
             t = self.trim + self.ts * self.k_trim * (self.pf[0] - force / self.force_per_rad)
             self.trim = min(max(t, -self.trim_max), self.trim_max)
         self.pf = self.prefilter.advance(self.pf, force_ref / self.force_per_rad)
 
     def _saturate(self, u: float) -> tuple[float, bool]:
-        if u > self.tmax:
-            return self.tmax, True
-        if u < -self.tmax:
-            return -self.tmax, True
-        return u, False
+        """The command clipped to +-torque_limit (zero on an encoder fault), and whether it
+        clipped."""
+        sat = u > self.tmax or u < -self.tmax
+        u = min(max(u, -self.tmax), self.tmax)
+        return (0.0 if self._enc else u), sat
+
+    def _held(self, sat: bool) -> bool:
+        """Integrators and adaptation hold while saturated or on an encoder fault."""
+        return sat or self._enc
+
+    def _status(self, sat: bool) -> int:
+        return ((STATUS_SATURATED if sat and not self._enc else 0)
+                | (STATUS_ENCODER_FAULT if self._enc else 0)
+                | (STATUS_LOAD_CELL_FAULT if self._lc else 0))
 
 
 class PID(_Base):
@@ -204,10 +236,11 @@ class PID(_Base):
         e_dot = vel - omega
         u, sat = self._saturate(self.kp * e + self.xi + self.kd * e_dot)
         self._advance_reference(force_ref, force, sat)
-        if not sat:
+        if not self._held(sat):
             self.xi += self.ts * self.ki * e
         nan = math.nan
-        return Output(u, pos, e, nan, nan, nan, sat, STATUS_SATURATED if sat else 0)
+        st = self._status(sat)
+        return Output(u, pos, e, nan, nan, nan, bool(st & STATUS_SATURATED), st)
 
 
 class SMC(_Base):
@@ -243,9 +276,10 @@ class SMC(_Base):
         pos, e, _, s, u_eq = self._surface(theta, omega)
         u, sat = self._saturate(u_eq + self.k_sw * _sign(s))  # (26)
         self._advance_reference(force_ref, force, sat)
-        if not sat:
+        if not self._held(sat):
             self.ie += self.ts * e
-        return Output(u, pos, e, s, self.k_sw, math.nan, sat, STATUS_SATURATED if sat else 0)
+        st = self._status(sat)
+        return Output(u, pos, e, s, self.k_sw, math.nan, bool(st & STATUS_SATURATED), st)
 
 
 class ASMCDOB(SMC):
@@ -285,16 +319,19 @@ class ASMCDOB(SMC):
         self._advance_reference(force_ref, force, sat)
         # Observer (30): z' = -L Td_hat + L (u - B w) = -L z + g, fed the applied torque.
         g = L * L * A * omega + L * (u - B * omega)
-        if self.method == "tustin":
+        if self._enc:
+            pass  # held
+        elif self.method == "tustin":
             self.z = ((1.0 - 0.5 * L * ts) * self.z + ts * g) / (1.0 + 0.5 * L * ts)
         else:
             self.z = self.z + ts * (g - L * self.z)
-        if not sat:
+        if not self._held(sat):
             self.ie += ts * e
             abs_s = abs(s)
             k_dot = self.a * abs_s * _sign(abs_s - self.eps) if k > self.eta else self.eta  # (35)
             self.k = min(max(k + ts * k_dot, self.eta), self.kmax)
-        return Output(u, pos, e, s, k, td_hat, sat, STATUS_SATURATED if sat else 0)
+        st = self._status(sat)
+        return Output(u, pos, e, s, k, td_hat, bool(st & STATUS_SATURATED), st)
 
 
 def make_controller(name: str, params: Params, ax: AxisConstants | None = None) -> _Base:

@@ -4,6 +4,8 @@ import math
 
 import numpy as np
 import pytest
+
+from codegen.vectors import _supervisor_state
 import sympy as sp
 
 from codegen.derive_control import CONTROLLERS, derive_controller, param_values
@@ -78,7 +80,7 @@ def _random_case(rng, name, tmax):
               "force_ref": rng.uniform(0, 600), "force": rng.uniform(0, 600)}
     state = {"pf_pos": theta + rng.normal(0, spread), "pf_vel": omega + rng.normal(0, 10 * spread),
              "pf_acc": rng.normal(0, 5.0), "ie": rng.normal(0, 1e-4),
-             "xi": rng.normal(0, 1.0), "trim": rng.normal(0, 0.05), "z": rng.normal(0, 2.0) + 3.0 * omega,
+             "xi": rng.normal(0, 1.0), "trim": rng.normal(0, 0.05), **_supervisor_state(rng, theta, inputs["force"]), "z": rng.normal(0, 2.0) + 3.0 * omega,
              "k": rng.choice([0.01, 0.02, rng.uniform(0.01, 1.0)])}
     return inputs, state
 

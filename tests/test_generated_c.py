@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from codegen.vectors import _supervisor_state
+
 from codegen.cli import main
 from codegen.generate import GenerateError, drop_context, render_drop, write_drop
 from codegen.params import load_params
@@ -165,7 +167,7 @@ def _random_cases(rng, n, params, name, numeric):
         inputs = {"theta": theta, "omega": omega, "force_ref": rng.uniform(0, 600),
                   "force": rng.uniform(0, 600)}
         full = {"pf_pos": theta + rng.normal(0, spread), "pf_vel": omega + rng.normal(0, 10 * spread),
-                "pf_acc": rng.normal(0, 5.0), "ie": rng.normal(0, 1e-4), "xi": rng.normal(0, 1.0), "trim": rng.normal(0, 0.05),
+                "pf_acc": rng.normal(0, 5.0), "ie": rng.normal(0, 1e-4), "xi": rng.normal(0, 1.0), "trim": rng.normal(0, 0.05), **_supervisor_state(rng, theta, inputs["force"]),
                 "z": rng.normal(0, 0.5) + 3 * omega,
                 "k": float(rng.choice([0.01, 0.02, rng.uniform(0.01, 1.0)]))}
         state = {k: full[k] for k in names}
@@ -280,7 +282,8 @@ def test_selftest_detects_a_wrong_parameter(mods):
     c = CController(mod, "asmc_dob")
     c.params.c3 = c.params.c3 * 1.001
     ref = make_controller("asmc_dob", load_params())
-    state = {"pf_pos": 1.0, "pf_vel": 0.1, "pf_acc": 0.0, "ie": 1e-5, "z": 0.3, "k": 0.05}
+    state = {"pf_pos": 1.0, "pf_vel": 0.1, "pf_acc": 0.0, "ie": 1e-5, "z": 0.3, "k": 0.05,
+             "th_prev": 0.99, "f_prev": 249.0, "anchor": 0.99}
     c.set_state(state)
     ref.set_state(state)
     inputs = dict(theta=0.99, omega=0.05, force_ref=300.0, force=250.0)

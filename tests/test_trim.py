@@ -42,11 +42,23 @@ def test_trim_is_bounded_and_frozen_while_saturated(trim_params):
     ctrl = make_controller("pid", trim_params)
     ctrl.reset(0.0, 0.0, 300.0, 0.0)
     theta, omega = 0.0, 0.0
-    for _ in range(3000):  # the axis follows perfectly, the load cell reads nothing:
-        out = ctrl.step(theta, omega, 300.0, 0.0)  # the trim runs to its bound and stops there
+    for i in range(3000):  # the axis follows perfectly, the load cell reads (almost) nothing:
+        out = ctrl.step(theta, omega, 300.0, 1e-3 * (i % 2))  # the trim runs to its bound
         assert not out.saturated
         theta, omega = out.theta_d, ctrl.get_state()["pf_vel"]
     assert ctrl.get_state()["trim"] == trim_params["trim.max_rad"]
+    # a reading that does not change at all while the axis moves is a stuck load cell:
+    # LOAD_CELL_FAULT, and the trim holds
+    from firmware_sim.reference import STATUS_LOAD_CELL_FAULT
+
+    ctrl.reset(0.0, 0.0, 300.0, 0.0)
+    theta, omega, faults = 0.0, 0.0, 0
+    for _ in range(1000):
+        out = ctrl.step(theta, omega, 300.0, 0.0)
+        faults += bool(out.status & STATUS_LOAD_CELL_FAULT)
+        theta, omega = out.theta_d, ctrl.get_state()["pf_vel"]
+    assert faults > 500
+    assert abs(ctrl.get_state()["trim"]) < 0.05
     # while the torque saturates the trim does not move
     ctrl = make_controller("asmc_dob", trim_params)
     ctrl.reset(0.0, 0.0, 300.0, 0.0)
