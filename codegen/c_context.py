@@ -65,7 +65,7 @@ def _unit_text(u: sp.Expr) -> str:
 
 
 def controller_context(system: DiscreteSystem, param_values: Mapping[str, float],
-                       numeric: str) -> dict[str, Any]:
+                       numeric: str, input_ranges: Mapping[str, Any]) -> dict[str, Any]:
     """Everything the templates need for one controller, as plain data."""
     ctype = NUMERIC_TYPES[numeric][0]
     name = check_identifier(system.name, "controller name")
@@ -90,7 +90,8 @@ def controller_context(system: DiscreteSystem, param_values: Mapping[str, float]
                            "literal": c_float_literal(coeffs[sym.name], numeric)})
 
     symbols: dict[str, str] = {}
-    symbols.update({s.name: f"in->{s.name}" for s in system.inputs})
+    # the law reads the inputs clamped to their declared ranges (a local copy g)
+    symbols.update({s.name: f"g.{s.name}" for s in system.inputs})
     symbols.update({s.name: f"st->{s.name}" for s in system.states})
     symbols.update({p["name"]: f"p->{p['name']}" for p in params})
     printer = PRINTERS[numeric](symbols, name)
@@ -113,10 +114,15 @@ def controller_context(system: DiscreteSystem, param_values: Mapping[str, float]
 
     reset_printer = PRINTERS[numeric]({k: v for k, v in symbols.items()
                                        if not v.startswith("st->")}, name)
+    ranges = {s.name: {"lo": c_float_literal(input_ranges[s.name].lo, numeric),
+                       "hi": c_float_literal(input_ranges[s.name].hi, numeric)}
+              for s in system.inputs}
     reset = [{"state": sym.name, "expr": reset_printer.doprint(expr)} for sym, expr in system.reset]
 
     body = " ".join(l["expr"] for l in locals_) + " " + " ".join(r["expr"] for r in reset)
-    helpers = sorted(h for h in ("abs", "min", "max", "sgn") if f"{name}_{h}(" in body)
+    # min and max also clamp the inputs in reset
+    helpers = sorted({h for h in ("abs", "min", "max", "sgn") if f"{name}_{h}(" in body}
+                     | {"min", "max"})
 
     def strip(n: str) -> str:
         return n[2:] if n.startswith("y_") else n
@@ -130,7 +136,8 @@ def controller_context(system: DiscreteSystem, param_values: Mapping[str, float]
         "method": system.method,
         "ctype": ctype,
         "numeric": numeric,
-        "inputs": [{"name": s.name, "unit": s.unit, "doc": s.doc} for s in system.inputs],
+        "inputs": [{"name": s.name, "unit": s.unit, "doc": s.doc, **ranges[s.name]}
+                   for s in system.inputs],
         "outputs": outputs,
         "flags": [{"name": strip(s.name), "local": s.name, "doc": s.doc,
                    "bit": FLAG_BITS[strip(s.name)]} for s in system.flags],
@@ -141,6 +148,8 @@ def controller_context(system: DiscreteSystem, param_values: Mapping[str, float]
         "finite_checks": [o["local"] for o in outputs] + [f"{s.name}_next" for s in system.states],
         "reset": reset,
         "reset_uses_params": any("p->" in r["expr"] for r in reset),
+        "reset_inputs": [s.name for s in system.inputs
+                         if any(re.search(rf"\bg\.{s.name}\b", r["expr"]) for r in reset)],
         "helpers": helpers,
         "zero": c_float_literal(0.0, numeric),
         "one": c_float_literal(1.0, numeric),

@@ -232,6 +232,23 @@ def cmd_schedule(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- faults ---------------------------------------------------------------------------------
+def cmd_faults(args: argparse.Namespace) -> int:
+    from firmware_sim.faults import fault_table, format_fault_table
+
+    params = _load(args)
+    table = fault_table(params, _controllers(args.controller))
+    print(format_fault_table(table, bool(params["trim.enabled"])))
+    if args.json:
+        doc = {"trim": bool(params["trim.enabled"]),
+               "faults": {f: {c: {k: (v if not (isinstance(v, float) and v == float("inf"))
+                                      else None) for k, v in r.items()}
+                              for c, r in row.items()} for f, row in table.items()}}
+        _atomic_write(Path(args.json), (json.dumps(doc, indent=2) + "\n").encode())
+        print(f"json: {args.json}")
+    return 0
+
+
 # -- bench ----------------------------------------------------------------------------------
 def cmd_bench(args: argparse.Namespace) -> int:
     import tempfile
@@ -319,6 +336,12 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--csv", metavar="FILE", help="write the schedule as CSV")
     sc.add_argument("--json", metavar="FILE", help="write the schedule as JSON")
     sc.set_defaults(func=cmd_schedule)
+
+    fa = sub.add_parser("faults", help="fault injection on paper-step: what each fault does")
+    _add_config_args(fa)
+    fa.add_argument("--controller", choices=CONTROLLER_CHOICES, default="all")
+    fa.add_argument("--json", metavar="FILE", help="write the table as JSON")
+    fa.set_defaults(func=cmd_faults)
 
     b = sub.add_parser("bench", help="cost on Cortex-M targets (emulated) and host throughput")
     _add_config_args(b)

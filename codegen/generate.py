@@ -121,7 +121,9 @@ def _controllers_context(params: Params, numeric: str,
     for name in controllers:
         system = system_for(params, name)
         values = param_values(name, params)
-        ctx = controller_context(system, values, numeric)
+        from codegen.fixed_design import input_ranges
+
+        ctx = controller_context(system, values, numeric, input_ranges(params))
         cases, skipped = golden_cases(params, name, numeric)
         table = vector_table([o["local"][2:] for o in ctx["outputs"]],
                              [s["name"] for s in ctx["states"]], cases, numeric)

@@ -28,11 +28,18 @@ class Controller(Protocol):
     def step(self, theta: float, omega: float, force_ref: float, force: float): ...
 
 
+Measurement = tuple[float, float, float, float]  # theta, omega, force_ref, force as measured
+
+
 def simulate(params: Params, scenario: str, controller: str, impl: str = "python",
              substeps: int = 10,
-             make: Callable[[str, Params], Controller] | None = None) -> Trace:
+             make: Callable[[str, Params], Controller] | None = None,
+             inject: Callable[[float, Measurement], Measurement] | None = None,
+             reset_at: tuple[float, ...] = ()) -> Trace:
     """Run one controller through one scenario. ``make`` builds the controller under test
-    (default: the Python reference for ``impl='python'``)."""
+    (default: the Python reference for ``impl='python'``). ``inject`` may corrupt what the
+    controller receives (sensor faults, firmware_sim.faults); ``reset_at`` re-enables the
+    controller (a bumpless reset) at those times."""
     sc = build_scenario(scenario, params)
     if make is None:
         if impl != "python":
@@ -60,7 +67,9 @@ def simulate(params: Params, scenario: str, controller: str, impl: str = "python
         if layup is not None:
             th_m += layup.angle_offset_rad(t, r)
         f_ref = sc.force_ref(t)
-        if i == 0:
+        if inject is not None:
+            th_m, om_m, f_ref, f_m = inject(t, (th_m, om_m, f_ref, f_m))
+        if i == 0 or any(abs(t - tr) < 0.5 * ts for tr in reset_at):
             ctrl.reset(th_m, om_m, f_ref, f_m)
         out = ctrl.step(th_m, om_m, f_ref, f_m)
         t_[i], fr_[i], f_[i], fm_[i], th_[i] = t, f_ref, force, f_m, st.theta

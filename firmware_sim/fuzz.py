@@ -5,7 +5,8 @@ controller that runs N steps with random and adversarial inputs and checks, afte
 what the drop promises (README, "The C source drop" and "Fixed point"):
 
 - float drops: every output finite (``x == x && x - x == 0``); ``|torque| <= torque limit``
-  exactly; a non-finite input (NaN, +-inf) gives exactly ``ASMCGEN_STATUS_INPUT_FAULT``,
+  exactly; ``ASMCGEN_STATUS_INPUT_RANGE`` exactly when a finite input is outside its declared
+  range; a non-finite input (NaN, +-inf) gives exactly ``ASMCGEN_STATUS_INPUT_FAULT``,
   torque 0, all outputs 0 and the state held; a non-finite result gives exactly
   ``ASMCGEN_STATUS_NUMERIC_FAULT`` with the same rule; otherwise the state after the step is
   finite; a reset with a non-finite input leaves the controller not ready;
@@ -415,6 +416,15 @@ static int fz_inputs_bad(const fz_gen *g)
     int i;
     for (i = 0; i < 4; ++i)
         if (!fz_finite((double)g->v[i])) return 1;
+    return 0;
+}
+
+/* a finite input outside its declared range: the drop clamps it and sets INPUT_RANGE */
+static int fz_inputs_outside(const fz_gen *g)
+{
+    int i;
+    for (i = 0; i < 4; ++i)
+        if ((double)g->v[i] < g->lo[i] || (double)g->v[i] > g->hi[i]) return 1;
     return 0;
 }
 
@@ -835,9 +845,11 @@ def _controller_loop(name: str, c: Mapping[str, Any], fixed: bool, sample_time: 
         held("NUMERIC_FAULT")
         a("        }")
         fail("(status & ~(uint32_t)(ASMCGEN_STATUS_SATURATED | ASMCGEN_STATUS_ENCODER_FAULT"
-             " | ASMCGEN_STATUS_LOAD_CELL_FAULT)) != 0u",
+             " | ASMCGEN_STATUS_LOAD_CELL_FAULT | ASMCGEN_STATUS_INPUT_RANGE)) != 0u",
              "unexpected status bit for finite inputs (SATURATED, ENCODER_FAULT, "
-             "LOAD_CELL_FAULT or NUMERIC_FAULT)")
+             "LOAD_CELL_FAULT, INPUT_RANGE or NUMERIC_FAULT)")
+        fail("((status & ASMCGEN_STATUS_INPUT_RANGE) != 0u) != (fz_inputs_outside(&gen) != 0)",
+             "INPUT_RANGE must be set exactly when a finite input is outside its declared range")
         fail("(status & ASMCGEN_STATUS_ENCODER_FAULT) && (out.torque != 0 || "
              "(status & ASMCGEN_STATUS_SATURATED))",
              "ENCODER_FAULT must command zero torque and not report SATURATED")

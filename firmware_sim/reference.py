@@ -13,7 +13,7 @@ Order in one step (the same in every implementation):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Mapping
 
 import numpy as np
@@ -28,6 +28,7 @@ STATUS_SATURATED = 1 << 0  # the torque command was clipped to +-torque_limit th
 STATUS_INPUT_FAULT = 1 << 1  # an input was NaN or infinite: torque 0, state held
 STATUS_NOT_READY = 1 << 2  # step before a successful reset: torque 0
 STATUS_NUMERIC_FAULT = 1 << 3  # the step produced a non-finite value: torque 0, state held
+STATUS_INPUT_RANGE = 1 << 4  # an input was outside its declared range and was clamped
 STATUS_ENCODER_FAULT = 1 << 5  # the angle jumped: torque 0, every state held
 STATUS_LOAD_CELL_FAULT = 1 << 6  # the load-cell reading is stuck: the trim is held
 
@@ -106,6 +107,10 @@ class _Base:
         self.jump_max = f["encoder_jump_max_rad"]
         self.stuck_angle = f["load_cell_stuck_angle_rad"]
         self.th_prev = self.f_prev = self.anchor = 0.0  # fault supervisor
+        r = params.section("fixed")  # the declared input ranges, for every numeric type
+        self.ranges = ((r["theta_min_rad"], r["theta_max_rad"]),
+                       (-r["omega_max_rad_s"], r["omega_max_rad_s"]),
+                       (0.0, r["force_ref_max_n"]), (r["force_min_n"], r["force_max_n"]))
         self._enc = self._lc = False
         self.ready = False  # init state: step outputs STATUS_NOT_READY until a reset
 
@@ -119,6 +124,7 @@ class _Base:
         that would not be finite, leave the controller not ready (and the state as it was)."""
         self.ready = _finite(theta, omega, force_ref, force)
         if self.ready:
+            (theta, omega, force_ref, force), _ = self._clamp(theta, omega, force_ref, force)
             saved = self._state_tuple()
             self.pf = (theta, omega, 0.0)  # theta_d starts where the axis is: no bump
             self.trim = 0.0
@@ -134,6 +140,7 @@ class _Base:
             return _fault(STATUS_NOT_READY)
         if not _finite(theta, omega, force_ref, force):
             return _fault(STATUS_INPUT_FAULT)
+        (theta, omega, force_ref, force), in_range = self._clamp(theta, omega, force_ref, force)
         saved = self._state_tuple()
         # fault supervisor: an encoder jump holds everything and commands zero torque; a stuck
         # load cell (reading unchanged while the axis moved) holds the trim
@@ -145,6 +152,8 @@ class _Base:
         if force != self.f_prev:
             self.anchor = theta
         self.f_prev = force
+        if not in_range:
+            out = replace(out, status=out.status | STATUS_INPUT_RANGE)
         if not (_finite(out.torque, out.theta_d, out.error) and _finite(*self._state_tuple())
                 and all(math.isnan(v) or math.isfinite(v) for v in (out.s, out.k, out.td_hat))):
             self._set_state_tuple(saved)
@@ -170,6 +179,11 @@ class _Base:
             self.trim, rest = rest[0], rest[1:]
         self.th_prev, self.f_prev, self.anchor = rest[:3]
         self._set_own(rest[3:])
+
+    def _clamp(self, *values: float) -> tuple[tuple[float, ...], bool]:
+        """Inputs clamped to their declared ranges, and whether they all were inside."""
+        out = tuple(min(max(v, lo), hi) for v, (lo, hi) in zip(values, self.ranges))
+        return out, out == values
 
     def _own(self) -> tuple[float, ...]:
         raise NotImplementedError

@@ -1,6 +1,7 @@
 """The generated C drop: rules, determinism, drift against the committed drop, and equivalence
 with the Python reference (cffi host build), step by step and in closed loop."""
 import json
+import math
 import os
 import re
 import shutil
@@ -328,12 +329,14 @@ def test_reset_bumpless_and_faults(mods, params, name):
         assert c.get_state() == before  # state held
     c.reset(float("nan"), 0.0, 0.0, 0.0)
     assert not c.ready
-    # finite inputs whose start state is not finite (found by the fuzzer): not ready either,
-    # in the C and in the reference alike
-    c.reset(theta, 3.4e38, force, force)  # z = L A omega overflows float32
+    # huge finite inputs (the fuzzer found that omega near FLT_MAX overflowed the observer's
+    # start state): a reset clamps its inputs to their declared ranges, so the start is finite
+    c.reset(theta, 3.4e38, force, force)
     ref = make_controller(name, params)
-    ref.reset(theta, 1.7e308, force, force)  # and float64
-    assert c.ready == ref.ready == (name != "asmc_dob")
+    ref.reset(theta, 1.7e308, force, force)
+    assert c.ready and ref.ready
+    assert all(math.isfinite(v) for v in c.get_state().values())
+    assert c.get_state()["pf_vel"] == ref.get_state()["pf_vel"] == params["fixed.omega_max_rad_s"]
 
 
 # -- the command ----------------------------------------------------------------------------
