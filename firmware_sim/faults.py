@@ -17,7 +17,8 @@ import numpy as np
 from codegen.params import Params
 from firmware_sim.closed_loop import Measurement, simulate
 from firmware_sim.reference import (STATUS_ENCODER_FAULT, STATUS_INPUT_FAULT,
-                                    STATUS_INPUT_RANGE, STATUS_LOAD_CELL_FAULT)
+                                    STATUS_INPUT_RANGE, STATUS_LOAD_CELL_FAULT,
+                                    STATUS_SATURATED)
 
 FAULT_START_S = 0.9
 BAND = 0.02
@@ -31,6 +32,7 @@ class Fault:
     inject: Callable[[float, Measurement, float], Measurement]  # (t, measured, t0) -> corrupted
     reset_after_s: float | None = None  # the drive re-enables the controller this long after
     expected_bit: int = 0
+    load_pulse_nm: float = 0.0  # an external torque on the axis during the fault (obstacle)
 
 
 def _window(t: float, t0: float, length: float) -> bool:
@@ -56,6 +58,9 @@ FAULTS: dict[str, Fault] = {f.name: f for f in (
     Fault("load-cell-dropout", "the load cell reads 0 N for 0.3 s", 0.3,
           lambda t, m, t0: (m[0], m[1], m[2], 0.0) if _window(t, t0, 0.3) else m,
           expected_bit=STATUS_LOAD_CELL_FAULT),
+    Fault("obstacle", "the roller meets an obstacle: 12 N*m of load torque for 50 ms, more than "
+          "the 8 N*m the drive can give", 0.05, lambda t, m, t0: m,
+          expected_bit=STATUS_SATURATED, load_pulse_nm=-12.0),
     Fault("set-point-spike", "a 5000 N set-point for 20 ms (a corrupted command)", 0.02,
           lambda t, m, t0: (m[0], m[1], 5000.0, m[3]) if _window(t, t0, 0.02) else m,
           expected_bit=STATUS_INPUT_RANGE),
@@ -99,7 +104,15 @@ def run_fault(params: Params, fault: str, controller: str, make=None) -> dict[st
         return Recorder()
 
     reset_at = (t0 + f.reset_after_s,) if f.reset_after_s is not None else ()
-    tr = simulate(params, "paper-step", controller, make=recording_make,
+    scenario = "paper-step"
+    if f.load_pulse_nm:  # the disturbance scenario with nothing but the pulse
+        scenario = "disturbance"
+        params = params.replace({"disturbance.waviness_amplitude_um": 0.0,
+                                 "disturbance.ripple_scale": 1.0,
+                                 "disturbance.load_pulse_nm": f.load_pulse_nm,
+                                 "disturbance.load_pulse_start_s": t0,
+                                 "disturbance.load_pulse_length_s": f.length_s})
+    tr = simulate(params, scenario, controller, make=recording_make,
                   inject=lambda t, m: inject(t, m, t0), reset_at=reset_at)
     target = 250.0 if fault == "load-cell-stuck" else tr.force_step_n
     t_end = t0 + f.length_s
@@ -117,6 +130,7 @@ def run_fault(params: Params, fault: str, controller: str, make=None) -> dict[st
             "recovery_s": recovery,
             "final_error_n": float(target - np.mean(tr.force[tr.t >= tr.t[-1] - 0.1])),
             "flagged": bool(np.any(bits[(tr.t >= t0) & (tr.t < t_end + 0.002)] & f.expected_bit)),
+            "saturated_samples": int(np.count_nonzero(bits[after] & STATUS_SATURATED)),
             "peak_torque_nm": float(np.max(np.abs(tr.torque[after])))}
 
 

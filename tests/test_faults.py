@@ -102,3 +102,12 @@ def test_faults_cli(tmp_path, capsys):
     out = capsys.readouterr().out
     for name in FAULTS:
         assert name in out
+
+
+def test_obstacle_saturates_and_recovers(tables):
+    """More load torque than the drive has: the command saturates (integral and adaptation
+    frozen), and the force comes back within 2 % once the obstacle is gone."""
+    for c, r in tables[0]["obstacle"].items():
+        assert r["saturated_samples"] > 20 and r["peak_torque_nm"] == 8.0, c
+        assert r["min_force_n"] < 250.0
+        assert r["recovery_s"] < 0.3
