@@ -28,7 +28,6 @@ from sympy.printing.c import C99CodePrinter
 from codegen.derive_plant import F_pn, derive_plant, f
 from codegen.params import Params
 from firmware_sim.cbuild import DEFAULT_CACHE, HOST_CFLAGS
-from firmware_sim.physics import axis_constants
 from firmware_sim.scenarios import build_scenario
 
 PLANT_FIELDS = ("inv_inertia", "damping", "r", "fc", "inv_vs", "kc", "cc", "inv_tau", "tmax",

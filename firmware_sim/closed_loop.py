@@ -7,7 +7,6 @@ first readings before the first step.
 """
 from __future__ import annotations
 
-import math
 from typing import Callable, Protocol
 
 import numpy as np

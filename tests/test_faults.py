@@ -5,7 +5,7 @@ import pytest
 
 from codegen.cli import main
 from codegen.params import load_params
-from firmware_sim.faults import FAULTS, fault_table, run_fault
+from firmware_sim.faults import FAULTS, fault_table
 from firmware_sim.reference import (STATUS_ENCODER_FAULT, STATUS_INPUT_RANGE,
                                     STATUS_LOAD_CELL_FAULT, make_controller)
 

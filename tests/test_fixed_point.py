@@ -3,7 +3,6 @@ against float64, error bounds, sanitizers and the absence of floating-point help
 import math
 import shutil
 import subprocess
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,7 +10,7 @@ import pytest
 from codegen.cli import main
 from codegen.envelope import simulated_envelope
 from codegen.fixed_design import fixed_program, meaningful_increments
-from codegen.fixed_point import INT32_MAX, INT32_MIN, Interval, check_increments, frac_for
+from codegen.fixed_point import INT32_MAX, INT32_MIN, check_increments, frac_for
 from codegen.vectors import _random_case, fixed_random_case
 from firmware_sim.cbuild import CController, build
 from firmware_sim.closed_loop import simulate
