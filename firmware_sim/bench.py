@@ -73,31 +73,31 @@ def target_costs(params: Params, drops: dict[str, Path], work: Path,
     return rows
 
 
-def host_throughput(params: Params, steps_note: int = 0) -> dict[str, float]:
-    """Closed-loop controller steps per second on paper-step for ASMC-DOB."""
+def host_throughput(params: Params, repeat: int = 3) -> dict[str, float]:
+    """Closed-loop controller steps per second on paper-step for ASMC-DOB (best of ``repeat``)."""
+    from codegen.cli import _c_controllers
+    from firmware_sim.c_loop import CLoop
     from firmware_sim.closed_loop import simulate
 
-    out = {}
-    t0 = time.perf_counter()
-    tr = simulate(params, "paper-step", "asmc_dob")
-    out["python_reference_steps_per_s"] = len(tr.t) / (time.perf_counter() - t0)
-
-    from codegen.cli import _c_controllers
+    def best(run) -> float:
+        rates = []
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            steps = run()
+            rates.append(steps / (time.perf_counter() - t0))
+        return max(rates)
 
     make = _c_controllers(params, "float32", CONTROLLERS)
-    t0 = time.perf_counter()
-    tr = simulate(params, "paper-step", "asmc_dob", make=make)
-    out["cffi_sil_steps_per_s"] = len(tr.t) / (time.perf_counter() - t0)
-
-    from firmware_sim.c_loop import CLoop
-
     loop = CLoop(params, "float64")
     loop.run("paper-step", "asmc_dob")  # build and warm up
-    t0 = time.perf_counter()
-    runs = 20
-    for _ in range(runs):
-        res = loop.run("paper-step", "asmc_dob")
-    out["c_loop_steps_per_s"] = runs * len(res["force"]) / (time.perf_counter() - t0)
+    out = {
+        "python_reference_steps_per_s": best(
+            lambda: len(simulate(params, "paper-step", "asmc_dob").t)),
+        "cffi_sil_steps_per_s": best(
+            lambda: len(simulate(params, "paper-step", "asmc_dob", make=make).t)),
+        "c_loop_steps_per_s": best(
+            lambda: sum(len(loop.run("paper-step", "asmc_dob")["force"]) for _ in range(20))),
+    }
     out["c_loop_speedup_vs_python"] = out["c_loop_steps_per_s"] / out["python_reference_steps_per_s"]
     return out
 
