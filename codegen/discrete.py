@@ -30,7 +30,7 @@ shared with ``sympy.cse``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, Mapping, Sequence
+from typing import Callable, Mapping
 
 import sympy as sp
 
@@ -332,21 +332,3 @@ def _dependency_order(assignments: list[tuple[sp.Symbol, sp.Basic]]) -> list[tup
         else:
             raise ValueError("circular assignments: " + ", ".join(s.name for s, _ in pending))
     return out
-
-
-def used_symbols(system: DiscreteSystem) -> set[str]:
-    names: set[str] = set()
-    for _, e in system.step:
-        names |= {s.name for s in e.free_symbols}
-    for _, e in system.reset:
-        names |= {s.name for s in e.free_symbols}
-    return names
-
-
-def check_names(system: DiscreteSystem, reserved: Sequence[str] = ()) -> None:
-    """Every assigned name is unique (C code and tests rely on it)."""
-    seen: set[str] = set(reserved)
-    for sym, _ in list(system.coefficients) + list(system.step):
-        if sym.name in seen:
-            raise ValueError(f"{system.name}: name '{sym.name}' assigned twice")
-        seen.add(sym.name)

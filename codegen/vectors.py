@@ -126,7 +126,9 @@ def _supervisor_state(rng, theta, force):
             "anchor": theta + (rng.choice([-0.1, 0.1]) if rng.random() < 0.5 else rng.normal(0, 0.005))}
 
 
-def _random_case(rng: np.random.Generator, force_per_rad: float) -> tuple[dict, dict]:
+def random_case(rng: np.random.Generator, force_per_rad: float) -> tuple[dict, dict]:
+    """Inputs and a state near the tracking regime, or (a quarter of them) far enough off that
+    the torque saturates. The state holds every controller's states; pick by name."""
     far = rng.random() < 0.25
     spread = 1.0 if far else 0.002
     theta = rng.uniform(-0.2, 600.0 / force_per_rad)
@@ -191,7 +193,7 @@ def golden_cases(params: Params, name: str, numeric: str, n_loop: int = 300,
     force_per_rad = axis_constants(params).force_per_rad_n
     n = 0
     while n < n_random:
-        inputs, full = _random_case(rng, force_per_rad)
+        inputs, full = random_case(rng, force_per_rad)
         state = {k: full[k] for k in states}
         if check.margin(inputs, state) < limit:
             skipped += 1

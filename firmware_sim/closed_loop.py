@@ -19,9 +19,6 @@ from firmware_sim.scenarios import build_scenario
 from firmware_sim.sensors import Sensors
 from firmware_sim.trace import Trace
 
-IMPLEMENTATIONS = ("python",)
-
-
 class Controller(Protocol):
     def reset(self, theta: float, omega: float, force_ref: float, force: float) -> None: ...
     def step(self, theta: float, omega: float, force_ref: float, force: float): ...
@@ -30,19 +27,16 @@ class Controller(Protocol):
 Measurement = tuple[float, float, float, float]  # theta, omega, force_ref, force as measured
 
 
-def simulate(params: Params, scenario: str, controller: str, impl: str = "python",
-             substeps: int = 10,
+def simulate(params: Params, scenario: str, controller: str, substeps: int = 10,
              make: Callable[[str, Params], Controller] | None = None,
              inject: Callable[[float, Measurement], Measurement] | None = None,
              reset_at: tuple[float, ...] = ()) -> Trace:
     """Run one controller through one scenario. ``make`` builds the controller under test
-    (default: the Python reference for ``impl='python'``). ``inject`` may corrupt what the
+    (default: the Python reference). ``inject`` may corrupt what the
     controller receives (sensor faults, firmware_sim.faults); ``reset_at`` re-enables the
     controller (a bumpless reset) at those times."""
     sc = build_scenario(scenario, params)
     if make is None:
-        if impl != "python":
-            raise ValueError(f"implementation '{impl}': expected one of {', '.join(IMPLEMENTATIONS)}")
         make = lambda name, p: make_controller(name, p, axis_constants(p))  # noqa: E731
     ctrl = make(controller, params)
     ts = params["controller.sample_time_s"]
@@ -80,11 +74,3 @@ def simulate(params: Params, scenario: str, controller: str, impl: str = "python
     return Trace(controller=controller, scenario=scenario, sample_time_s=ts,
                  step_time_s=sc.step_time_s, settle_start_s=sc.settle_start_s,
                  force_step_n=sc.force_step_n, **cols)
-
-
-def simulate_all(params: Params, scenario: str, controllers=("pid", "smc", "asmc_dob"),
-                 impl: str = "python") -> list[Trace]:
-    return [simulate(params, scenario, c, impl) for c in controllers]
-
-
-__all__ = ["simulate", "simulate_all", "IMPLEMENTATIONS"]

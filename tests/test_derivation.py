@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from codegen.vectors import _supervisor_state
+from codegen.vectors import random_case
 import sympy as sp
 
 from codegen.derive_control import CONTROLLERS, derive_controller, param_values
@@ -70,21 +70,6 @@ def test_prefilter_poles(method):
     assert x_ss == pytest.approx([1.0, 0.0, 0.0], abs=1e-9)
 
 
-def _random_case(rng, name, tmax):
-    """A state/input pair near the tracking regime, or (a quarter of them) far enough off that
-    the torque saturates."""
-    far = rng.random() < 0.25
-    spread = 1.0 if far else 0.002
-    theta, omega = rng.uniform(-0.5, 2.0), rng.normal(0, 2.0)
-    inputs = {"theta": theta, "omega": omega,
-              "force_ref": rng.uniform(0, 600), "force": rng.uniform(0, 600)}
-    state = {"pf_pos": theta + rng.normal(0, spread), "pf_vel": omega + rng.normal(0, 10 * spread),
-             "pf_acc": rng.normal(0, 5.0), "ie": rng.normal(0, 1e-4),
-             "xi": rng.normal(0, 1.0), "trim": rng.normal(0, 0.05), **_supervisor_state(rng, theta, inputs["force"]), "z": rng.normal(0, 2.0) + 3.0 * omega,
-             "k": rng.choice([0.01, 0.02, rng.uniform(0.01, 1.0)])}
-    return inputs, state
-
-
 @pytest.mark.parametrize("trim", [0, 1])
 @pytest.mark.parametrize("method", ["euler", "tustin"])
 @pytest.mark.parametrize("name", CONTROLLERS)
@@ -97,7 +82,7 @@ def test_sympy_system_equals_reference(params, name, method, trim):
     rng = np.random.default_rng(7)
     saturated = 0
     for _ in range(400):
-        inputs, state = _random_case(rng, name, p["drive.torque_limit_nm"])
+        inputs, state = random_case(rng, axis_constants(p).force_per_rad_n)
         st = {s.name: state[s.name] for s in system.states}
         ref.set_state(st)
         out = ref.step(**inputs)

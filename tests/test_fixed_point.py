@@ -11,7 +11,7 @@ from codegen.cli import main
 from codegen.envelope import simulated_envelope
 from codegen.fixed_design import fixed_program, meaningful_increments
 from codegen.fixed_point import INT32_MAX, INT32_MIN, check_increments, frac_for
-from codegen.vectors import _random_case, fixed_random_case
+from codegen.vectors import random_case, fixed_random_case
 from firmware_sim.cbuild import CController, build
 from firmware_sim.closed_loop import simulate
 from firmware_sim.fixed_model import STATUS_INPUT_RANGE, FixedModel, align, rshift_round, sat32
@@ -180,7 +180,7 @@ def test_per_step_error_within_printed_bound(params, name):
     fxr = params.section("fixed")
     checked = 0
     while checked < 3000:
-        inputs, full = _random_case(rng, kpr)
+        inputs, full = random_case(rng, kpr)
         inputs["theta"] = min(max(inputs["theta"], fxr["theta_min_rad"]), fxr["theta_max_rad"])
         inputs["force_ref"] = min(inputs["force_ref"], fxr["force_ref_max_n"])
         state = {s["name"]: full[s["name"]] for s in prog.states}

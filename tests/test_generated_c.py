@@ -12,12 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from codegen.vectors import _supervisor_state
 
 from codegen.cli import main
 from codegen.generate import GenerateError, drop_context, render_drop, write_drop
 from codegen.params import load_params
-from codegen.vectors import AmbiguityCheck, SWITCH_MARGIN_ULPS, UNIT_ROUNDOFF
+from codegen.vectors import SWITCH_MARGIN_ULPS, UNIT_ROUNDOFF, AmbiguityCheck, random_case
 from codegen.derive_control import derive_controller, param_values
 from firmware_sim.cbuild import CController, build
 from firmware_sim.closed_loop import simulate
@@ -162,15 +161,7 @@ def _random_cases(rng, n, params, name, numeric):
     kpr = axis_constants(params).force_per_rad_n
     cases = []
     while len(cases) < n:
-        far = rng.random() < 0.25
-        spread = 1.0 if far else 0.002
-        theta, omega = rng.uniform(-0.2, 600 / kpr), rng.normal(0, 2.0)
-        inputs = {"theta": theta, "omega": omega, "force_ref": rng.uniform(0, 600),
-                  "force": rng.uniform(0, 600)}
-        full = {"pf_pos": theta + rng.normal(0, spread), "pf_vel": omega + rng.normal(0, 10 * spread),
-                "pf_acc": rng.normal(0, 5.0), "ie": rng.normal(0, 1e-4), "xi": rng.normal(0, 1.0), "trim": rng.normal(0, 0.05), **_supervisor_state(rng, theta, inputs["force"]),
-                "z": rng.normal(0, 0.5) + 3 * omega,
-                "k": float(rng.choice([0.01, 0.02, rng.uniform(0.01, 1.0)]))}
+        inputs, full = random_case(rng, kpr)
         state = {k: full[k] for k in names}
         if check.margin(inputs, state) >= limit:
             cases.append((inputs, state))
