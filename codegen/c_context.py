@@ -121,7 +121,7 @@ def controller_context(system: DiscreteSystem, param_values: Mapping[str, float]
 
     body = " ".join(l["expr"] for l in locals_) + " " + " ".join(r["expr"] for r in reset)
     # min and max also clamp the inputs in reset
-    helpers = sorted({h for h in ("abs", "min", "max", "sgn") if f"{name}_{h}(" in body}
+    helpers = sorted({h for h in ("abs", "min", "max", "sgn", "mulsgn") if f"{name}_{h}(" in body}
                      | {"min", "max"})
 
     def strip(n: str) -> str:
@@ -145,7 +145,10 @@ def controller_context(system: DiscreteSystem, param_values: Mapping[str, float]
                    for s in system.states],
         "params": params,
         "locals": locals_,
-        "finite_checks": [o["local"] for o in outputs] + [f"{s.name}_next" for s in system.states],
+        # what the step stores, and the torque: the other outputs come from the present state
+        # (checked when it was stored) and the clamped inputs
+        "finite_checks": [o["local"] for o in outputs if o["name"] == "torque"]
+        + [f"{s.name}_next" for s in system.states],
         "reset": reset,
         "reset_uses_params": any("p->" in r["expr"] for r in reset),
         "reset_inputs": [s.name for s in system.inputs

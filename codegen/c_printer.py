@@ -86,6 +86,13 @@ class ControllerPrinter(C99CodePrinter):
     def _print_Abs(self, expr):
         return f"{self.helper}_abs({self._print(expr.args[0])})"
 
+    def _print_Mul(self, expr):
+        signs = [a for a in expr.args if isinstance(a, sp.sign)]
+        if len(signs) == 1:  # y * sign(x): a selection, no multiplication
+            rest = sp.Mul(*[a for a in expr.args if a is not signs[0]])
+            return f"{self.helper}_mulsgn({self._print(rest)}, {self._print(signs[0].args[0])})"
+        return super()._print_Mul(expr)
+
     def _print_sign(self, expr):
         return f"{self.helper}_sgn({self._print(expr.args[0])})"
 

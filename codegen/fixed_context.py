@@ -17,7 +17,7 @@ def _aligned32(n: Node, frac: int) -> str:
     """Node value at a coarser or equal frac, as an int32 expression."""
     if n.frac == frac:
         return _ref(n)
-    return f"(int32_t)asmcgen_rsr64((int64_t){_ref(n)}, {n.frac - frac})"
+    return f"asmcgen_rsr32({_ref(n)}, {n.frac - frac})"
 
 
 def _align64(expr: str, f_from: int, f_to: int) -> str:
@@ -28,31 +28,68 @@ def _align64(expr: str, f_from: int, f_to: int) -> str:
     return expr
 
 
+def _sum_statement(n: Node, g) -> str:
+    """A sum in int64 (products exact, one accumulator) or, when no partial sum can leave
+    int32 (the generator's bound), in int32."""
+    def pre(a, b):  # |term| before its alignment
+        return g(a).max_raw() * (g(b).max_raw() if b is not None else 1)
+
+    wide = n.mag >= 2**31 or any(pre(a, b) >= 2**31 for _, a, b in n.terms) or any(
+        b is not None and g(b).op != "sgn" and g(a).op != "sgn" for _, a, b in n.terms)
+    if (n.sat and len(n.terms) == 2 and all(s > 0 and b is None and g(a).frac == n.frac
+                                            for s, a, b in n.terms) and n.acc_frac == n.frac):
+        (_, a, _), (_, b, _) = n.terms
+        return f"const int32_t {n.id} = asmcgen_add_sat32({_ref(g(a))}, {_ref(g(b))});"
+    parts = []
+    for sign, a, b in n.terms:
+        na, nb = g(a), (g(b) if b is not None else None)
+        if nb is None:
+            f = na.frac
+            expr = f"(int64_t){_ref(na)}" if wide else _ref(na)
+        else:
+            f = na.frac + nb.frac
+            if nb.op == "sgn" or na.op == "sgn":
+                x, sg = (na, nb) if nb.op == "sgn" else (nb, na)
+                expr = f"asmcgen_mulsgn{'64' if wide else '32'}({_ref(x)}, {_ref(sg)})"
+            else:
+                expr = f"asmcgen_mul64({_ref(na)}, {_ref(nb)})"
+        if wide:
+            expr = _align64(expr, f, n.acc_frac)
+        elif f > n.acc_frac:
+            expr = f"asmcgen_rsr32({expr}, {f - n.acc_frac})"
+        elif f < n.acc_frac:
+            expr = f"{expr} * {1 << (n.acc_frac - f)}"
+        parts.append(("-" if sign < 0 else "+", expr))
+    acc = " ".join(f"{s} {e}" for s, e in parts)
+    acc = acc[2:] if acc.startswith("+ ") else acc
+    if not wide:
+        value = acc if n.acc_frac == n.frac else f"asmcgen_rsr32({acc}, {n.acc_frac - n.frac})"
+        return f"const int32_t {n.id} = {value};"
+    value = _align64("(" + acc + ")", n.acc_frac, n.frac)
+    if n.sat:
+        return f"const int32_t {n.id} = asmcgen_sat32({value});"
+    return f"const int32_t {n.id} = (int32_t){value}; /* in range by construction */"
+
+
 def _statement(n: Node, by_id: dict[str, Node]) -> str:
     g = by_id.__getitem__
     if n.op == "param":  # a constant of the law (not a named parameter)
         return f"const int32_t {n.id} = {n.raw};"
     if n.op == "sum":
-        parts = []
-        for sign, a, b in n.terms:
-            if b is None:
-                expr, f = f"(int64_t){_ref(g(a))}", g(a).frac
-            else:
-                expr, f = f"(int64_t){_ref(g(a))} * {_ref(g(b))}", g(a).frac + g(b).frac
-            parts.append(("-" if sign < 0 else "+", _align64(expr, f, n.acc_frac)))
-        acc = " ".join(f"{s} {e}" for s, e in parts)
-        acc = acc[2:] if acc.startswith("+ ") else acc
-        return f"const int32_t {n.id} = asmcgen_sat32({_align64('(' + acc + ')', n.acc_frac, n.frac)});"
+        return _sum_statement(n, g)
     if n.op == "convert":
         a = g(n.args[0])
         if a.frac > n.frac:
-            return f"const int32_t {n.id} = asmcgen_sat32(asmcgen_rsr64((int64_t){_ref(a)}, {a.frac - n.frac}));"
+            return f"const int32_t {n.id} = asmcgen_rsr32({_ref(a)}, {a.frac - n.frac});"
         return f"const int32_t {n.id} = asmcgen_lsl_sat32({_ref(a)}, {n.frac - a.frac});"
     if n.op in ("min", "max"):
         a, b = (g(x) for x in n.args)
         return f"const int32_t {n.id} = asmcgen_{n.op}_i32({_aligned32(a, n.frac)}, {_aligned32(b, n.frac)});"
     if n.op == "abs":
-        return f"const int32_t {n.id} = asmcgen_abs_sat32({_ref(g(n.args[0]))});"
+        a = g(n.args[0])
+        if a.rlo > -(2**31):  # INT32_MIN cannot occur: a plain |x|
+            return f"const int32_t {n.id} = asmcgen_abs32({_ref(a)});"
+        return f"const int32_t {n.id} = asmcgen_abs_sat32({_ref(a)});"
     if n.op == "sgn":
         return f"const int32_t {n.id} = asmcgen_sgn_i32({_ref(g(n.args[0]))});"
     if n.op == "gt":
@@ -82,7 +119,6 @@ def fixed_controller_context(prog: FixedProgram, doc: str, method: str,
                   if n.op not in ("input", "state") and not (n.op == "param" and n.name)]
     reset_statements = [_statement(n, reset_ids) for n in prog.reset
                         if n.op not in ("input", "state") and not (n.op == "param" and n.name)]
-    used_params = {n.name for n in (*prog.step, *prog.reset) if n.op == "param" and n.name}
 
     def field(d, extra=None):
         out = {"name": check_identifier(d["name"], "field"), "unit": d["unit"], "doc": d["doc"],
@@ -108,12 +144,13 @@ def fixed_controller_context(prog: FixedProgram, doc: str, method: str,
                              "reset": prog.reset_state[s["name"]], "source": s["source"],
                              "range": [s["range"].lo, s["range"].hi]}) for s in prog.states],
         "params": [{"name": p["name"], "frac": p["frac"], "raw": p["raw"], "value": p["value"],
-                    "format": format_name(p["frac"]), "error": p["error"]}
-                   for p in prog.params if p["name"] in used_params],
+                    "format": format_name(p["frac"]), "error": p["error"], "param": p["param"]}
+                   for p in prog.params],
         "statements": statements,
         "reset_statements": reset_statements,
         "reset_inputs": used_in(reset_text),
         "step_inputs": used_in(step_text),
+        "step_input_names": [i["name"] for i in used_in(step_text)],
         "reset_uses_params": "p->" in reset_text,
         "flags": [{"name": k, "node": v, "bit": FLAG_BITS[k]} for k, v in prog.flags.items()],
         "sample_time_s": sample_time_s,

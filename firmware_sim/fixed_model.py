@@ -83,7 +83,10 @@ class FixedModel:
                     else:
                         t, f = v[a] * v[b], frac[a] + frac[b]
                     acc += sign * align(t, f, n.acc_frac)
-                v[n.id] = sat32(align(acc, n.acc_frac, n.frac))
+                r = align(acc, n.acc_frac, n.frac)
+                if not n.sat and not INT32_MIN <= r <= INT32_MAX:
+                    raise AssertionError(f"{n.id}: sum outside int32 without saturation")
+                v[n.id] = sat32(r)
             elif op == "convert":
                 (a,) = n.args
                 v[n.id] = sat32(align(v[a], frac[a], n.frac))
@@ -121,6 +124,10 @@ class FixedModel:
             else:
                 raise ValueError(f"unknown operation {op}")
             frac[n.id] = n.frac
+            if n.frac is not None and not n.rlo <= v[n.id] <= n.rhi:
+                # the generator's raw range (for any state bit pattern) is what its no-overflow
+                # and no-saturation proofs rest on: a value outside it is a generator bug
+                raise AssertionError(f"{n.id} = {v[n.id]} outside its raw range [{n.rlo}, {n.rhi}]")
         self.near_switch = near
         return v, status
 

@@ -131,6 +131,14 @@ int32_t w_min_i32(int32_t a, int32_t b);
 int32_t w_max_i32(int32_t a, int32_t b);
 int32_t w_abs_sat32(int32_t x);
 int32_t w_sgn_i32(int32_t x);
+int32_t w_rsr32(int32_t x, unsigned s);
+int32_t w_abs32(int32_t x);
+int64_t w_mul64(int32_t a, int32_t b);
+int64_t w_mul64_halves(int32_t a, int32_t b);
+int32_t w_add_sat32(int32_t a, int32_t b);
+int32_t w_add_sat32_portable(int32_t a, int32_t b);
+int64_t w_mulsgn64(int32_t x, int32_t sg);
+int32_t w_mulsgn32(int32_t x, int32_t sg);
 """
 HELPERS_SRC = """
 #include "asmcgen_fixed.h"
@@ -143,6 +151,38 @@ int32_t w_min_i32(int32_t a, int32_t b) { return asmcgen_min_i32(a, b); }
 int32_t w_max_i32(int32_t a, int32_t b) { return asmcgen_max_i32(a, b); }
 int32_t w_abs_sat32(int32_t x) { return asmcgen_abs_sat32(x); }
 int32_t w_sgn_i32(int32_t x) { return asmcgen_sgn_i32(x); }
+int32_t w_rsr32(int32_t x, unsigned s) { return asmcgen_rsr32(x, s); }
+int32_t w_abs32(int32_t x) { return asmcgen_abs32(x); }
+int64_t w_mul64(int32_t a, int32_t b) { return asmcgen_mul64(a, b); }
+int32_t w_add_sat32(int32_t a, int32_t b) { return asmcgen_add_sat32(a, b); }
+int64_t w_mulsgn64(int32_t x, int32_t sg) { return asmcgen_mulsgn64(x, sg); }
+int32_t w_mulsgn32(int32_t x, int32_t sg) { return asmcgen_mulsgn32(x, sg); }
+/* the Thumb-1 product and the non-GNU saturating add, built on the host */
+#undef ASMCGEN_FIXED_H
+#define ASMCGEN_MUL64_HALVES
+#define asmcgen_sat32 h_sat32
+#define asmcgen_rsr64 h_rsr64
+#define asmcgen_rsr32 h_rsr32
+#define asmcgen_mul64 h_mul64
+#define asmcgen_mulsgn64 h_mulsgn64
+#define asmcgen_mulsgn32 h_mulsgn32
+#define asmcgen_lsl64 h_lsl64
+#define asmcgen_lsl_sat32 h_lsl_sat32
+#define asmcgen_clamp_i32 h_clamp_i32
+#define asmcgen_min_i32 h_min_i32
+#define asmcgen_max_i32 h_max_i32
+#define asmcgen_abs_sat32 h_abs_sat32
+#define asmcgen_abs32 h_abs32
+#define asmcgen_sgn_i32 h_sgn_i32
+#define asmcgen_add_sat32 h_add_sat32
+#define asmcgen_asr32 h_asr32
+#define asmcgen_asr64 h_asr64
+#pragma push_macro("__GNUC__")
+#undef __GNUC__
+#include "asmcgen_fixed.h"
+#pragma pop_macro("__GNUC__")
+int64_t w_mul64_halves(int32_t a, int32_t b) { return h_mul64(a, b); }
+int32_t w_add_sat32_portable(int32_t a, int32_t b) { return h_add_sat32(a, b); }
 """
 
 
@@ -201,6 +241,54 @@ def test_rsr64(helpers, x, s):
     got = helpers.w_rsr64(x, s)
     assert got == rshift_round(x, s) == align(x, s, 0)
     assert got == math.floor(Fraction(x, 2**s) + Fraction(1, 2))
+
+
+EDGES32 = (INT32_MIN, INT32_MIN + 1, -65536, -65535, -1, 0, 1, 65535, 65536, INT32_MAX)
+
+
+@HYP
+@given(x=int32, s=st.integers(1, 31))
+@example(x=INT32_MAX, s=1)
+@example(x=INT32_MIN, s=1)
+@example(x=INT32_MIN, s=31)
+@example(x=INT32_MAX, s=31)
+@example(x=-1, s=1)
+@example(x=-3, s=1)
+def test_rsr32_is_the_same_rounding(helpers, x, s):
+    assert helpers.w_rsr32(x, s) == rshift_round(x, s)
+
+
+@HYP
+@given(a=int32 | st.sampled_from(EDGES32), b=int32 | st.sampled_from(EDGES32))
+def test_mul64_both_forms_exact(helpers, a, b):
+    """The product is exact in both forms: (int64_t)a * b and the four 16x16 products of the
+    Thumb-1 form (built here on the host with ASMCGEN_MUL64_HALVES)."""
+    assert helpers.w_mul64(a, b) == a * b
+    assert helpers.w_mul64_halves(a, b) == a * b
+
+
+@HYP
+@given(a=int32 | st.sampled_from(EDGES32), b=int32 | st.sampled_from(EDGES32))
+def test_add_sat32_both_forms(helpers, a, b):
+    assert helpers.w_add_sat32(a, b) == sat32(a + b)
+    assert helpers.w_add_sat32_portable(a, b) == sat32(a + b)
+
+
+@HYP
+@given(x=st.integers(INT32_MIN + 1, INT32_MAX))
+@example(x=INT32_MIN + 1)
+@example(x=INT32_MAX)
+def test_abs32(helpers, x):
+    assert helpers.w_abs32(x) == abs(x) == model_abs(x)
+
+
+@HYP
+@given(x=int32, sg=st.sampled_from((-1, 0, 1)))
+@example(x=INT32_MIN, sg=-1)
+def test_mulsgn(helpers, x, sg):
+    assert helpers.w_mulsgn64(x, sg) == x * sg
+    if x != INT32_MIN:  # the 32-bit form is emitted only where |x| < 2^31
+        assert helpers.w_mulsgn32(x, sg) == x * sg
 
 
 @HYP

@@ -12,38 +12,33 @@
 #include "asmc_dob.h"
 
 const asmc_dob_params_t asmc_dob_params_default = {
-    .Ts = 1099511628, /* 0.001 in */
-    .torque_limit = 1073741824, /* 8 in Q4.27 */
-    .inertia = 2063876720, /* 0.0300333591 in */
-    .lead_over_2pi = 1399941684, /* 0.00127323954 in */
-    .jump_max = 1717986918, /* 0.2 in */
-    .stuck_angle = 1374389535, /* 0.005 in */
-    .adapt_rate = 1073741824, /* 2 in Q2.29 */
-    .adapt_eps = 1717986918, /* 0.05 in */
-    .adapt_eta = 1374389535, /* 0.01 in */
-    .gain_init = 1717986918, /* 0.05 in */
-    .gain_max = 1073741824, /* 1 in Q1.30 */
-    .c0 = 1389401405, /* 5.17592358 in Q3.28 */
-    .c1 = 1677721600, /* 1600 in Q11.20 */
+    .c1 = 3276800, /* 1600 in Q20.11 */
     .c2 = 1342177280, /* 80 in Q7.24 */
     .c3 = 1612403688, /* 48.0533745 in Q6.25 */
-    .c4 = 1289922950, /* 2.40266873 in Q2.29 */
-    .c5 = 1612403688, /* 3.00333591 in Q2.29 */
-    .c6 = 2147479479, /* 0.999998059 in Q0.31 */
-    .c7 = 1092787357, /* 4.85295074e-07 in */
+    .c4 = 322480738, /* 2.40266873 in Q4.27 */
+    .inertia = 128992295, /* 0.0300333591 in */
+    .neg_c0 = -694700703, /* -5.17592358 in Q4.27 */
+    .jump_max = 53687091, /* 0.2 in Q3.28 */
+    .stuck_angle = 1342177, /* 0.005 in Q3.28 */
+    .torque_limit = 8388608, /* 8 in Q11.20 */
+    .neg_c5 = -1612403688, /* -3.00333591 in Q2.29 */
+    .c7 = 17074802, /* 4.85295074e-07 in */
     .c8 = 1099190408, /* 0.000999707852 in */
-    .c9 = 1098589675, /* 7.6229972e-09 in */
-    .c10 = 2146228883, /* 0.999415705 in Q0.31 */
+    .c9 = 268210, /* 7.6229972e-09 in */
     .c11 = 2134350307, /* 0.000970590148 in */
-    .c12 = 2134350307, /* 0.00388236059 in */
-    .c13 = 2145682958, /* 1.52459944e-05 in */
-    .c14 = 2021169295, /* 0.941180296 in Q0.31 */
-    .c15 = 1254764536, /* 1.16859054 in Q1.30 */
-    .c16 = 2084326472, /* 7.76472118 in Q3.28 */
-    .c17 = 2095393514, /* 0.0304919888 in */
-    .c18 = 1942961396, /* 0.904761905 in Q0.31 */
+    .c13 = 16763148, /* 1.52459944e-05 in */
+    .neg_c12 = -33349224, /* -0.00388236059 in */
+    .c17 = 261924189, /* 0.0304919888 in */
+    .neg_c15 = -627382268, /* -1.16859054 in Q2.29 */
+    .neg_c16 = -521081618, /* -7.76472118 in Q5.26 */
+    .Ts = 1099511628, /* 0.001 in */
     .c19 = 1636178018, /* 0.0952380952 in */
-    .c20 = 1134384656, /* 0.26411951 in */
+    .c20 = 141798082, /* 0.26411951 in Q2.29 */
+    .adapt_eta = 10737418, /* 0.01 in Q1.30 */
+    .gain_max = 1073741824, /* 1 in Q1.30 */
+    .c5 = 1612403688, /* 3.00333591 in Q2.29 */
+    .lead_over_2pi = 21874089, /* 0.00127323954 in */
+    .gain_init = 53687091, /* 0.05 in Q1.30 */
 };
 
 void asmc_dob_init(asmc_dob_state_t *st, const asmc_dob_params_t *p)
@@ -71,21 +66,20 @@ void asmc_dob_reset(asmc_dob_state_t *st, const asmc_dob_input_t *in)
     const int32_t in_theta = asmcgen_clamp_i32(in->theta, -268435456, 1610612736);
     const int32_t in_omega = asmcgen_clamp_i32(in->omega, -1677721600, 1677721600);
     const int32_t in_force = asmcgen_clamp_i32(in->force, -209715200, 2097152000);
-    const int32_t r36 = asmcgen_sat32(asmcgen_rsr64((int64_t)in_theta, 1));
-    const int32_t r37 = 0;
-    const int32_t r38 = asmcgen_sat32(asmcgen_rsr64((int64_t)in_force, 1));
-    const int32_t r39 = 0;
-    const int32_t r40 = asmcgen_sat32(asmcgen_rsr64(((int64_t)p->c5 * in_omega + asmcgen_rsr64((int64_t)in_force * p->lead_over_2pi, 7)), 31));
-    const int32_t r41 = asmcgen_sat32(asmcgen_rsr64((int64_t)p->gain_init, 5));
-    st->pf_pos = r36;
+    const int32_t r4 = asmcgen_rsr32(in_theta, 1);
+    const int32_t r6 = 0;
+    const int32_t r7 = asmcgen_rsr32(in_force, 1);
+    const int32_t r8 = 0;
+    const int32_t r15 = (int32_t)asmcgen_rsr64((asmcgen_lsl64(asmcgen_mul64(p->c5, in_omega), 1) + asmcgen_mul64(p->lead_over_2pi, in_force)), 32); /* in range by construction */
+    st->pf_pos = r4;
     st->pf_vel = in_omega;
-    st->pf_acc = r37;
+    st->pf_acc = r6;
     st->th_prev = in_theta;
-    st->f_prev = r38;
+    st->f_prev = r7;
     st->anchor = in_theta;
-    st->ie = r39;
-    st->z = r40;
-    st->k = r41;
+    st->ie = r8;
+    st->z = r15;
+    st->k = p->gain_init;
     st->ready = true;
 }
 
@@ -104,90 +98,130 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
         out->status = ASMCGEN_STATUS_NOT_READY;
         return;
     }
-    if ((in->theta < -268435456) || (in->theta > 1610612736)) {
-        status |= ASMCGEN_STATUS_INPUT_RANGE;
+    /* Inputs outside their declared ranges are clamped and flagged. */
+    int32_t in_theta = in->theta;
+    if (in_theta < -268435456) {
+        in_theta = -268435456;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
+    } else if (in_theta > 1610612736) {
+        in_theta = 1610612736;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
     }
-    if ((in->omega < -1677721600) || (in->omega > 1677721600)) {
-        status |= ASMCGEN_STATUS_INPUT_RANGE;
+    int32_t in_omega = in->omega;
+    if (in_omega < -1677721600) {
+        in_omega = -1677721600;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
+    } else if (in_omega > 1677721600) {
+        in_omega = 1677721600;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
     }
-    if ((in->force_ref < 0) || (in->force_ref > 1468006400)) {
-        status |= ASMCGEN_STATUS_INPUT_RANGE;
+    int32_t in_force_ref = in->force_ref;
+    if (in_force_ref < 0) {
+        in_force_ref = 0;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
+    } else if (in_force_ref > 1468006400) {
+        in_force_ref = 1468006400;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
     }
-    if ((in->force < -209715200) || (in->force > 2097152000)) {
-        status |= ASMCGEN_STATUS_INPUT_RANGE;
+    int32_t in_force = in->force;
+    if (in_force < -209715200) {
+        in_force = -209715200;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
+    } else if (in_force > 2097152000) {
+        in_force = 2097152000;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
     }
-    const int32_t in_theta = asmcgen_clamp_i32(in->theta, -268435456, 1610612736);
-    const int32_t in_omega = asmcgen_clamp_i32(in->omega, -1677721600, 1677721600);
-    const int32_t in_force_ref = asmcgen_clamp_i32(in->force_ref, 0, 1468006400);
-    const int32_t in_force = asmcgen_clamp_i32(in->force, -209715200, 2097152000);
     /* Outputs from the present state and inputs, then the next state. */
-    const int32_t t45 = asmcgen_sat32((- (int64_t)in_theta));
-    const int32_t t46 = asmcgen_sat32(asmcgen_rsr64((asmcgen_lsl64((int64_t)st->pf_pos, 1) + (int64_t)t45), 1));
-    const int32_t t47 = asmcgen_sat32(asmcgen_rsr64((asmcgen_lsl64((int64_t)st->pf_vel, 27) - asmcgen_lsl64((int64_t)in_omega, 27) + asmcgen_rsr64((int64_t)p->c1 * st->ie, 8) + (int64_t)p->c2 * t46), 31));
-    const int32_t t48 = asmcgen_sgn_i32(t47);
-    const int32_t t49 = asmcgen_sat32(asmcgen_rsr64((asmcgen_lsl64((int64_t)st->z, 6) + asmcgen_rsr64((int64_t)p->c3 * t46, 24) + asmcgen_rsr64((int64_t)p->c4 * st->pf_vel, 25) + asmcgen_rsr64((int64_t)p->inertia * st->pf_acc, 27) + asmcgen_rsr64((int64_t)st->k * t48, 1) - asmcgen_rsr64((int64_t)p->c0 * in_omega, 24)), 9));
-    const int32_t t50 = asmcgen_abs_sat32(t47);
-    const int32_t t51 = asmcgen_sat32(asmcgen_rsr64(((int64_t)st->th_prev + (int64_t)t45), 1));
-    const int32_t t52 = asmcgen_abs_sat32(t51);
-    const bool t53 = t52 > (int32_t)asmcgen_rsr64((int64_t)p->jump_max, 5);
-    const bool t54 = st->f_prev == (int32_t)asmcgen_rsr64((int64_t)in_force, 1);
-    const int32_t t55 = asmcgen_sat32(asmcgen_rsr64(((int64_t)st->anchor + (int64_t)t45), 1));
-    const int32_t t56 = asmcgen_abs_sat32(t55);
-    const bool t57 = t56 > (int32_t)asmcgen_rsr64((int64_t)p->stuck_angle, 10);
-    const bool t58 = t54 && t57;
-    const bool t59 = !t53;
-    const int32_t t60 = asmcgen_abs_sat32(t49);
-    const bool t61 = t60 > (int32_t)asmcgen_rsr64((int64_t)p->torque_limit, 7);
-    const bool t62 = t59 && t61;
-    const bool t63 = t53 || t62;
-    const int32_t t64 = asmcgen_sat32((- (int64_t)p->torque_limit));
-    const int32_t t65 = asmcgen_max_i32((int32_t)asmcgen_rsr64((int64_t)t64, 7), t49);
-    const int32_t t66 = asmcgen_min_i32((int32_t)asmcgen_rsr64((int64_t)p->torque_limit, 7), t65);
-    const int32_t t67 = 0;
-    const int32_t t68 = asmcgen_sat32(asmcgen_rsr64((int64_t)t67, 3));
-    const int32_t t69 = asmcgen_lsl_sat32(t66, 7);
-    const int32_t t70 = t53 ? t68 : t69;
-    const int32_t t71 = asmcgen_sat32(asmcgen_rsr64((asmcgen_lsl64((int64_t)st->z, 30) - asmcgen_rsr64((int64_t)p->c5 * in_omega, 1)), 31));
-    const int32_t t72 = asmcgen_sat32(asmcgen_rsr64((asmcgen_rsr64((int64_t)p->c6 * st->pf_pos, 1) + asmcgen_rsr64((int64_t)p->c7 * st->pf_acc, 13) + asmcgen_rsr64((int64_t)p->c8 * st->pf_vel, 7) + asmcgen_rsr64((int64_t)p->c9 * in_force_ref, 20)), 30));
-    const int32_t t73 = t53 ? st->pf_pos : t72;
-    const int32_t t75 = asmcgen_sat32(asmcgen_rsr64((asmcgen_rsr64((int64_t)p->c10 * st->pf_vel, 1) + asmcgen_rsr64((int64_t)p->c11 * st->pf_acc, 6) + asmcgen_rsr64((int64_t)p->c13 * in_force_ref, 13) - asmcgen_rsr64((int64_t)p->c12 * st->pf_pos, 12)), 30));
-    const int32_t t76 = t53 ? st->pf_vel : t75;
-    const int32_t t77 = asmcgen_sat32(asmcgen_rsr64((asmcgen_rsr64((int64_t)p->c14 * st->pf_acc, 1) + asmcgen_rsr64((int64_t)p->c17 * in_force_ref, 7) - asmcgen_rsr64((int64_t)p->c15 * st->pf_vel, 5) - asmcgen_rsr64((int64_t)p->c16 * st->pf_pos, 6)), 30));
-    const int32_t t78 = t53 ? st->pf_acc : t77;
-    const int32_t t79 = t53 ? st->th_prev : in_theta;
-    const int32_t t80 = asmcgen_sat32(asmcgen_rsr64((int64_t)in_force, 1));
-    const int32_t t81 = t54 ? st->anchor : in_theta;
-    const int32_t t83 = asmcgen_sat32(asmcgen_rsr64((asmcgen_lsl64((int64_t)st->ie, 28) + (int64_t)p->Ts * t46), 28));
-    const int32_t t84 = t63 ? st->ie : t83;
-    const int32_t t85 = asmcgen_sat32(asmcgen_rsr64(((int64_t)p->c18 * st->z + asmcgen_rsr64((int64_t)p->c19 * t70, 7) + asmcgen_rsr64((int64_t)p->c20 * in_omega, 3)), 31));
-    const int32_t t86 = t53 ? st->z : t85;
-    const int32_t t87 = asmcgen_sat32(asmcgen_rsr64((int64_t)p->adapt_eta, 7));
-    const bool t88 = st->k > (int32_t)asmcgen_rsr64((int64_t)p->adapt_eta, 7);
-    const int32_t t89 = asmcgen_sat32(asmcgen_rsr64((asmcgen_lsl64((int64_t)t50, 14) - (int64_t)p->adapt_eps), 14));
-    const int32_t t90 = asmcgen_sgn_i32(t89);
-    const int32_t t91 = asmcgen_sat32(asmcgen_rsr64(((int64_t)p->adapt_rate * t50), 30));
-    const int32_t t92 = asmcgen_sat32(((int64_t)t91 * t90));
-    const int32_t t93 = asmcgen_sat32(asmcgen_rsr64((int64_t)p->adapt_eta, 17));
-    const int32_t t94 = t88 ? t92 : t93;
-    const int32_t t96 = asmcgen_sat32(asmcgen_rsr64((asmcgen_lsl64((int64_t)st->k, 29) + asmcgen_rsr64((int64_t)p->Ts * t94, 1)), 29));
-    const int32_t t97 = asmcgen_max_i32(t87, t96);
-    const int32_t t98 = asmcgen_min_i32(p->gain_max, t97);
-    const int32_t t99 = t63 ? st->k : t98;
+    const int32_t t15 = asmcgen_rsr32(in_theta, 1);
+    const int32_t t16 = - t15;
+    const int32_t t17 = asmcgen_rsr32(st->pf_pos, 1);
+    const int32_t t18 = asmcgen_rsr32(in_theta, 2);
+    const int32_t t19 = - t18;
+    const int32_t t20 = t17 + t19;
+    const int32_t t28 = asmcgen_rsr32(st->pf_vel, 6);
+    const int32_t t29 = asmcgen_rsr32(in_omega, 6);
+    const int32_t t30 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t28, 32) - asmcgen_lsl64((int64_t)t29, 32) + asmcgen_mul64(p->c1, st->ie) + asmcgen_mul64(p->c2, t20)), 32); /* in range by construction */
+    const int32_t t34 = asmcgen_sgn_i32(t30);
+    const int32_t t41 = asmcgen_rsr32(st->z, 3);
+    const int32_t t42 = asmcgen_rsr32(st->k, 10);
+    const int32_t t43 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t41, 32) + asmcgen_mul64(p->c3, t20) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_lsl64(asmcgen_mulsgn64(t42, t34), 32) + asmcgen_mul64(p->neg_c0, in_omega)), 32); /* in range by construction */
+    const int32_t t44 = asmcgen_abs32(t30);
+    const int32_t t45 = asmcgen_rsr32(st->th_prev, 1);
+    const int32_t t46 = t45 + t16;
+    const int32_t t47 = asmcgen_abs32(t46);
+    const bool t50 = t47 > p->jump_max;
+    const bool t51 = st->f_prev == asmcgen_rsr32(in_force, 1);
+    const int32_t t52 = asmcgen_rsr32(st->anchor, 1);
+    const int32_t t53 = t52 + t16;
+    const int32_t t54 = asmcgen_abs32(t53);
+    const bool t57 = t54 > p->stuck_angle;
+    const bool t58 = t51 && t57;
+    const bool t59 = !t50;
+    const int32_t t60 = asmcgen_abs32(t43);
+    const bool t63 = t60 > p->torque_limit;
+    const bool t64 = t59 && t63;
+    const bool t65 = t50 || t64;
+    const int32_t t67 = -8388608;
+    const int32_t t68 = asmcgen_max_i32(t67, t43);
+    const int32_t t69 = asmcgen_min_i32(p->torque_limit, t68);
+    const int32_t t71 = 0;
+    const int32_t t72 = t50 ? t71 : t69;
+    const int32_t t76 = asmcgen_rsr32(st->z, 1);
+    const int32_t t77 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t76, 32) + asmcgen_mul64(p->neg_c5, in_omega)), 32); /* in range by construction */
+    const int32_t t94 = -266794;
+    const int32_t t96 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t94, st->pf_pos) + asmcgen_mul64(p->c7, st->pf_acc) + asmcgen_mul64(p->c8, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c9, in_force_ref), 1)), 32); /* in range by construction */
+    const int32_t t97 = asmcgen_rsr32(t96, 5);
+    const int32_t t98 = asmcgen_add_sat32(st->pf_pos, t97);
+    const int32_t t99 = t50 ? st->pf_pos : t98;
+    const int32_t t119 = -40152465;
+    const int32_t t122 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t119, st->pf_vel) + asmcgen_mul64(p->c11, st->pf_acc) + asmcgen_mul64(p->c13, in_force_ref) + asmcgen_mul64(p->neg_c12, st->pf_pos)), 32); /* in range by construction */
+    const int32_t t123 = asmcgen_rsr32(t122, 4);
+    const int32_t t124 = asmcgen_add_sat32(st->pf_vel, t123);
+    const int32_t t125 = t50 ? st->pf_vel : t124;
+    const int32_t t146 = -1010514823;
+    const int32_t t150 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t146, st->pf_acc) + asmcgen_mul64(p->c17, in_force_ref) + asmcgen_mul64(p->neg_c15, st->pf_vel) + asmcgen_mul64(p->neg_c16, st->pf_pos)), 32); /* in range by construction */
+    const int32_t t151 = asmcgen_rsr32(t150, 2);
+    const int32_t t152 = asmcgen_add_sat32(st->pf_acc, t151);
+    const int32_t t153 = t50 ? st->pf_acc : t152;
+    const int32_t t154 = t50 ? st->th_prev : in_theta;
+    const int32_t t155 = asmcgen_rsr32(in_force, 1);
+    const int32_t t156 = t51 ? st->anchor : in_theta;
+    const int32_t t162 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->Ts, t20)), 32); /* in range by construction */
+    const int32_t t163 = asmcgen_sat32(((int64_t)st->ie + asmcgen_lsl64((int64_t)t162, 5)));
+    const int32_t t164 = t65 ? st->ie : t163;
+    const int32_t t177 = -204522252;
+    const int32_t t178 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t177, st->z) + asmcgen_mul64(p->c19, t72) + asmcgen_mul64(p->c20, in_omega)), 32); /* in range by construction */
+    const int32_t t179 = asmcgen_sat32(((int64_t)st->z + asmcgen_lsl64((int64_t)t178, 1)));
+    const int32_t t180 = t50 ? st->z : t179;
+    const bool t186 = st->k > p->adapt_eta;
+    const int32_t t190 = 104858;
+    const int32_t t191 = t44 * 4 - t190;
+    const int32_t t192 = asmcgen_sgn_i32(t191);
+    const int32_t t194 = 1099511628;
+    const int32_t t195 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t194, t44)), 32); /* in range by construction */
+    const int32_t t196 = asmcgen_mulsgn32(t195, t192) * 16;
+    const int32_t t197 = 10737;
+    const int32_t t198 = t186 ? t196 : t197;
+    const int32_t t202 = t198;
+    const int32_t t203 = asmcgen_add_sat32(st->k, t202);
+    const int32_t t204 = asmcgen_max_i32(p->adapt_eta, t203);
+    const int32_t t205 = asmcgen_min_i32(p->gain_max, t204);
+    const int32_t t206 = t65 ? st->k : t205;
     /* Outputs first: they may read the present state. */
-    out->torque = t70;
+    out->torque = t72;
     out->theta_d = st->pf_pos;
-    out->error = t46;
-    out->s = t47;
+    out->error = t20;
+    out->s = t30;
     out->k = st->k;
-    out->td_hat = t71;
-    out->status = status | (t53 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t58 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t62 ? ASMCGEN_STATUS_SATURATED : 0u);
-    st->pf_pos = t73;
-    st->pf_vel = t76;
-    st->pf_acc = t78;
-    st->th_prev = t79;
-    st->f_prev = t80;
-    st->anchor = t81;
-    st->ie = t84;
-    st->z = t86;
-    st->k = t99;
+    out->td_hat = t77;
+    out->status = status | (t50 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t58 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t64 ? ASMCGEN_STATUS_SATURATED : 0u);
+    st->pf_pos = t99;
+    st->pf_vel = t125;
+    st->pf_acc = t153;
+    st->th_prev = t154;
+    st->f_prev = t155;
+    st->anchor = t156;
+    st->ie = t164;
+    st->z = t180;
+    st->k = t206;
 }

@@ -34,18 +34,18 @@ extern "C" {
 #define ASMC_DOB_FORCE_FRAC_BITS 21
 #define ASMC_DOB_FORCE_TO_RAW(x) ((int32_t)((x) * 2097152 + (((x) >= 0) ? 0.5 : -0.5)))
 #define ASMC_DOB_FORCE_FROM_RAW(r) ((double)(r) / 2097152)
-#define ASMC_DOB_TORQUE_FRAC_BITS 27
-#define ASMC_DOB_TORQUE_TO_RAW(x) ((int32_t)((x) * 134217728 + (((x) >= 0) ? 0.5 : -0.5)))
-#define ASMC_DOB_TORQUE_FROM_RAW(r) ((double)(r) / 134217728)
+#define ASMC_DOB_TORQUE_FRAC_BITS 20
+#define ASMC_DOB_TORQUE_TO_RAW(x) ((int32_t)((x) * 1048576 + (((x) >= 0) ? 0.5 : -0.5)))
+#define ASMC_DOB_TORQUE_FROM_RAW(r) ((double)(r) / 1048576)
 #define ASMC_DOB_THETA_D_FRAC_BITS 28
 #define ASMC_DOB_THETA_D_TO_RAW(x) ((int32_t)((x) * 268435456 + (((x) >= 0) ? 0.5 : -0.5)))
 #define ASMC_DOB_THETA_D_FROM_RAW(r) ((double)(r) / 268435456)
-#define ASMC_DOB_ERROR_FRAC_BITS 28
-#define ASMC_DOB_ERROR_TO_RAW(x) ((int32_t)((x) * 268435456 + (((x) >= 0) ? 0.5 : -0.5)))
-#define ASMC_DOB_ERROR_FROM_RAW(r) ((double)(r) / 268435456)
-#define ASMC_DOB_S_FRAC_BITS 21
-#define ASMC_DOB_S_TO_RAW(x) ((int32_t)((x) * 2097152 + (((x) >= 0) ? 0.5 : -0.5)))
-#define ASMC_DOB_S_FROM_RAW(r) ((double)(r) / 2097152)
+#define ASMC_DOB_ERROR_FRAC_BITS 27
+#define ASMC_DOB_ERROR_TO_RAW(x) ((int32_t)((x) * 134217728 + (((x) >= 0) ? 0.5 : -0.5)))
+#define ASMC_DOB_ERROR_FROM_RAW(r) ((double)(r) / 134217728)
+#define ASMC_DOB_S_FRAC_BITS 19
+#define ASMC_DOB_S_TO_RAW(x) ((int32_t)((x) * 524288 + (((x) >= 0) ? 0.5 : -0.5)))
+#define ASMC_DOB_S_FROM_RAW(r) ((double)(r) / 524288)
 #define ASMC_DOB_K_FRAC_BITS 30
 #define ASMC_DOB_K_TO_RAW(x) ((int32_t)((x) * 1073741824 + (((x) >= 0) ? 0.5 : -0.5)))
 #define ASMC_DOB_K_FROM_RAW(r) ((double)(r) / 1073741824)
@@ -64,49 +64,46 @@ typedef struct {
 
 /** Outputs of one step. torque is the command for the current loop; the rest is diagnostics. */
 typedef struct {
-    int32_t torque; /**< [N*m, Q4.27] torque command, saturated */
+    int32_t torque; /**< [N*m, Q11.20] torque command, saturated */
     int32_t theta_d; /**< [rad, Q3.28] angle reference */
-    int32_t error; /**< [rad, Q3.28] angle tracking error theta_d - theta */
-    int32_t s; /**< [rad/s, Q10.21] sliding variable */
+    int32_t error; /**< [rad, Q4.27] angle tracking error theta_d - theta */
+    int32_t s; /**< [rad/s, Q12.19] sliding variable */
     int32_t k; /**< [N*m, Q1.30] switching gain used this step */
     int32_t td_hat; /**< [N*m, Q9.22] disturbance estimate */
     uint32_t status; /**< [1] ASMCGEN_STATUS_* bits */
 } asmc_dob_output_t;
 
-/** Parameters, quantised at generation time (round to nearest): constant, may live in flash. */
+/** Parameters, quantised at generation time (round to nearest): constant, may live in flash.
+ *  A parameter used in several formats has one field per format (name_q<frac>); neg_<name>
+ *  holds -name for a subtracted term, so that every product is a multiply-accumulate. */
 typedef struct {
-    int32_t Ts; /**< [Q-9.40] 0.001, quantisation error 2e-13 */
-    int32_t torque_limit; /**< [Q4.27] 8, quantisation error 0 */
-    int32_t inertia; /**< [Q-5.36] 0.0300333591, quantisation error 1.8e-12 */
-    int32_t lead_over_2pi; /**< [Q-9.40] 0.00127323954, quantisation error 3.5e-13 */
-    int32_t jump_max; /**< [Q-2.33] 0.2, quantisation error 4.7e-11 */
-    int32_t stuck_angle; /**< [Q-7.38] 0.005, quantisation error 1e-12 */
-    int32_t adapt_rate; /**< [Q2.29] 2, quantisation error 0 */
-    int32_t adapt_eps; /**< [Q-4.35] 0.05, quantisation error 1.2e-11 */
-    int32_t adapt_eta; /**< [Q-6.37] 0.01, quantisation error 2e-12 */
-    int32_t gain_init; /**< [Q-4.35] 0.05, quantisation error 1.2e-11 */
-    int32_t gain_max; /**< [Q1.30] 1, quantisation error 0 */
-    int32_t c0; /**< [Q3.28] 5.17592358, quantisation error 1.5e-09 */
-    int32_t c1; /**< [Q11.20] 1600, quantisation error 0 */
-    int32_t c2; /**< [Q7.24] 80, quantisation error 0 */
-    int32_t c3; /**< [Q6.25] 48.0533745, quantisation error 1.2e-08 */
-    int32_t c4; /**< [Q2.29] 2.40266873, quantisation error 1.5e-10 */
-    int32_t c5; /**< [Q2.29] 3.00333591, quantisation error 7.5e-10 */
-    int32_t c6; /**< [Q0.31] 0.999998059, quantisation error 1.6e-10 */
-    int32_t c7; /**< [Q-20.51] 4.85295074e-07, quantisation error 6e-17 */
-    int32_t c8; /**< [Q-9.40] 0.000999707852, quantisation error 5e-14 */
-    int32_t c9; /**< [Q-26.57] 7.6229972e-09, quantisation error 2.8e-18 */
-    int32_t c10; /**< [Q0.31] 0.999415705, quantisation error 2.2e-10 */
-    int32_t c11; /**< [Q-10.41] 0.000970590148, quantisation error 4.4e-14 */
-    int32_t c12; /**< [Q-8.39] 0.00388236059, quantisation error 1.8e-13 */
-    int32_t c13; /**< [Q-16.47] 1.52459944e-05, quantisation error 1.4e-15 */
-    int32_t c14; /**< [Q0.31] 0.941180296, quantisation error 7.9e-11 */
-    int32_t c15; /**< [Q1.30] 1.16859054, quantisation error 9.9e-11 */
-    int32_t c16; /**< [Q3.28] 7.76472118, quantisation error 1.5e-09 */
-    int32_t c17; /**< [Q-5.36] 0.0304919888, quantisation error 2e-12 */
-    int32_t c18; /**< [Q0.31] 0.904761905, quantisation error 8.9e-11 */
-    int32_t c19; /**< [Q-3.34] 0.0952380952, quantisation error 2.8e-11 */
-    int32_t c20; /**< [Q-1.32] 0.26411951, quantisation error 4.9e-11 */
+    int32_t c1; /**< [Q20.11] c1 = 1600, quantisation error 0 */
+    int32_t c2; /**< [Q7.24] c2 = 80, quantisation error 0 */
+    int32_t c3; /**< [Q6.25] c3 = 48.0533745, quantisation error 1.2e-08 */
+    int32_t c4; /**< [Q4.27] c4 = 2.40266873, quantisation error 3.6e-09 */
+    int32_t inertia; /**< [Q-1.32] inertia = 0.0300333591, quantisation error 1.8e-12 */
+    int32_t neg_c0; /**< [Q4.27] -c0 = -5.17592358, quantisation error 2.2e-09 */
+    int32_t jump_max; /**< [Q3.28] jump_max = 0.2, quantisation error 7.5e-10 */
+    int32_t stuck_angle; /**< [Q3.28] stuck_angle = 0.005, quantisation error 1e-09 */
+    int32_t torque_limit; /**< [Q11.20] torque_limit = 8, quantisation error 0 */
+    int32_t neg_c5; /**< [Q2.29] -c5 = -3.00333591, quantisation error 7.5e-10 */
+    int32_t c7; /**< [Q-14.45] c7 = 4.85295074e-07, quantisation error 1.3e-14 */
+    int32_t c8; /**< [Q-9.40] c8 = 0.000999707852, quantisation error 5e-14 */
+    int32_t c9; /**< [Q-14.45] c9 = 7.6229972e-09, quantisation error 1.1e-14 */
+    int32_t c11; /**< [Q-10.41] c11 = 0.000970590148, quantisation error 4.4e-14 */
+    int32_t c13; /**< [Q-9.40] c13 = 1.52459944e-05, quantisation error 1e-13 */
+    int32_t neg_c12; /**< [Q-2.33] -c12 = -0.00388236059, quantisation error 5.3e-11 */
+    int32_t c17; /**< [Q-2.33] c17 = 0.0304919888, quantisation error 2.7e-11 */
+    int32_t neg_c15; /**< [Q2.29] -c15 = -1.16859054, quantisation error 9.9e-11 */
+    int32_t neg_c16; /**< [Q5.26] -c16 = -7.76472118, quantisation error 1.5e-09 */
+    int32_t Ts; /**< [Q-9.40] Ts = 0.001, quantisation error 2e-13 */
+    int32_t c19; /**< [Q-3.34] c19 = 0.0952380952, quantisation error 2.8e-11 */
+    int32_t c20; /**< [Q2.29] c20 = 0.26411951, quantisation error 4.9e-11 */
+    int32_t adapt_eta; /**< [Q1.30] adapt_eta = 0.01, quantisation error 2.2e-10 */
+    int32_t gain_max; /**< [Q1.30] gain_max = 1, quantisation error 0 */
+    int32_t c5; /**< [Q2.29] c5 = 3.00333591, quantisation error 7.5e-10 */
+    int32_t lead_over_2pi; /**< [Q-3.34] lead_over_2pi = 0.00127323954, quantisation error 1.1e-11 */
+    int32_t gain_init; /**< [Q1.30] gain_init = 0.05, quantisation error 1.9e-10 */
 } asmc_dob_params_t;
 
 /** State: RAM, one per axis. */

@@ -7,8 +7,8 @@
  * Regenerate with: asmcgen generate --numeric fixed --controller all
  */
 /*
- * A signal is an int32_t with a binary point: value = raw / 2^frac. Products are formed in
- * int64_t. Every helper is defined for every argument bit pattern it can receive from the
+ * A signal is an int32_t with a binary point: value = raw / 2^frac. Products are exact in
+ * int64_t and summed in one 64-bit accumulator per expression, rounded once. Every helper is defined for every argument bit pattern it can receive from the
  * generated code: no signed overflow, no left shift of a negative value (left shifts are
  * multiplications), no division.
  * Rounding is to nearest, ties toward +infinity: floor(x / 2^s + 1/2).
@@ -26,18 +26,86 @@ static inline int32_t asmcgen_sat32(int64_t x)
     return (x > INT32_MAX) ? INT32_MAX : ((x < INT32_MIN) ? INT32_MIN : (int32_t)x);
 }
 
-/* The rounding shift below relies on >> of a negative value being an arithmetic shift: C99
- * leaves that implementation-defined (not undefined); GCC, Clang, IAR and Arm Compiler define
- * it as arithmetic. This line refuses to compile anywhere it is not. */
-typedef char asmcgen_requires_arithmetic_shift[((-8 >> 1) == -4) ? 1 : -1];
+/** a + b saturated to int32, for any int32 a and b.
+ *  Scaling and overflow: none (same format in and out); an overflowing sum clips to the bound
+ *  on its side. With GCC 5+ or Clang the overflow test is the add's own flag. */
+static inline int32_t asmcgen_add_sat32(int32_t a, int32_t b)
+{
+#if (defined(__GNUC__) && (__GNUC__ >= 5)) || defined(__clang__)
+    int32_t r;
+    if (__builtin_add_overflow(a, b, &r)) {
+        return (a < 0) ? INT32_MIN : INT32_MAX;
+    }
+    return r;
+#else
+    return asmcgen_sat32((int64_t)a + b);
+#endif
+}
+
+/** floor(x / 2^s), 0 <= s <= 31 (63 for the 64-bit form).
+ *  Scaling and overflow: none. Written so that no negative value is shifted (C99 leaves >> of
+ *  a negative value implementation-defined): ~x is non-negative when x is negative, and
+ *  ~(~x >> s) = floor(x / 2^s). GCC and Clang compile it to one arithmetic shift. */
+static inline int32_t asmcgen_asr32(int32_t x, unsigned s)
+{
+    return (x < 0) ? ~(~x >> s) : (x >> s);
+}
+static inline int64_t asmcgen_asr64(int64_t x, unsigned s)
+{
+    return (x < 0) ? ~(~x >> s) : (x >> s);
+}
 
 /** Round-to-nearest right shift: floor(x / 2^s + 1/2), 1 <= s <= 62.
- *  Scaling and overflow: requires |x| < 2^62 (the generator sizes every accumulator so that
- *  this holds for any int32 operands), so x + 2^(s-1) cannot overflow; the result is x / 2^s
- *  rounded to nearest, ties toward +infinity. */
+ *  Scaling and overflow: requires |x| + 2^(s-1) < 2^63; the generator sizes every accumulator
+ *  so that this holds for any int32 operands (it checks the bound exactly per sum), so
+ *  x + 2^(s-1) cannot overflow. The result is x / 2^s rounded to nearest, ties toward
+ *  +infinity. */
 static inline int64_t asmcgen_rsr64(int64_t x, unsigned s)
 {
-    return (x + ((int64_t)1 << (s - 1u))) >> s;
+    return asmcgen_asr64(x + ((int64_t)1 << (s - 1u)), s);
+}
+
+/** The same rounding right shift on 32 bits, 1 <= s <= 31: floor(x / 2^s + 1/2).
+ *  Scaling and overflow: none for any int32 x; computed as floor(x / 2^s) plus the bit just
+ *  below the cut, so nothing is added before the shift that could overflow. */
+static inline int32_t asmcgen_rsr32(int32_t x, unsigned s)
+{
+    return asmcgen_asr32(x, s) + (asmcgen_asr32(x, s - 1u) & 1);
+}
+
+/** Exact product of two int32 values as int64.
+ *  Scaling and overflow: none; |a * b| <= 2^62. The fractional bits add up (the generator
+ *  chooses coefficient formats so that most products land on their accumulator unshifted).
+ *  Thumb-1 cores (Cortex-M0/M0+/M23) have no 32x32->64 multiply instruction, and
+ *  `(int64_t)a * b` would call the 64x64 library routine __aeabi_lmul; there the product is
+ *  formed from four 16x16->32 MULS products instead, which gives the same exact value. Define
+ *  ASMCGEN_MUL64_HALVES to use that form anywhere (the tests do, on the host). */
+static inline int64_t asmcgen_mul64(int32_t a, int32_t b)
+{
+#if defined(ASMCGEN_MUL64_HALVES) || (defined(__ARM_ARCH_ISA_THUMB) && (__ARM_ARCH_ISA_THUMB == 1))
+    const int32_t ah = asmcgen_asr32(a, 16), bh = asmcgen_asr32(b, 16); /* [-2^15, 2^15) */
+    const int32_t al = (int32_t)((uint32_t)a & 0xFFFFu); /* [0, 2^16) */
+    const int32_t bl = (int32_t)((uint32_t)b & 0xFFFFu);
+    const uint32_t ll = (uint32_t)al * (uint32_t)bl;     /* < 2^32 */
+    const int32_t hl = ah * bl;                          /* |.| < 2^31 */
+    const int32_t lh = al * bh;
+    const int32_t hh = ah * bh;                          /* |.| <= 2^30 */
+    return (int64_t)hh * 4294967296 + (int64_t)hl * 65536 + (int64_t)lh * 65536 + (int64_t)ll;
+#else
+    return (int64_t)a * b;
+#endif
+}
+
+/** x * sg for a sign sg in {-1, 0, 1}, without a multiplication.
+ *  Scaling and overflow: the 64-bit form has none; the 32-bit form is emitted only where
+ *  the generator has shown |x| < 2^31 (x is never INT32_MIN there). */
+static inline int64_t asmcgen_mulsgn64(int32_t x, int32_t sg)
+{
+    return (sg > 0) ? (int64_t)x : ((sg < 0) ? -(int64_t)x : 0);
+}
+static inline int32_t asmcgen_mulsgn32(int32_t x, int32_t sg)
+{
+    return (sg > 0) ? x : ((sg < 0) ? -x : 0);
 }
 
 /** Exact left shift as a multiplication: x * 2^s, 0 <= s <= 62.
@@ -72,6 +140,13 @@ static inline int32_t asmcgen_max_i32(int32_t a, int32_t b) { return (a > b) ? a
 static inline int32_t asmcgen_abs_sat32(int32_t x)
 {
     return (x >= 0) ? x : ((x == INT32_MIN) ? INT32_MAX : -x);
+}
+
+/** |x| for x != INT32_MIN (the generator emits it only where its range analysis excludes
+ *  INT32_MIN). Same format in and out. */
+static inline int32_t asmcgen_abs32(int32_t x)
+{
+    return (x < 0) ? -x : x;
 }
 
 /** Sign of x as -1, 0 or 1 (format: 0 fractional bits). */

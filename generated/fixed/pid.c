@@ -12,25 +12,22 @@
 #include "pid.h"
 
 const pid_params_t pid_params_default = {
-    .torque_limit = 1073741824, /* 8 in Q4.27 */
-    .lead_over_2pi = 1399941684, /* 0.00127323954 in */
+    .kd = 226425307, /* 3.374 in Q5.26 */
     .kp = 1209301729, /* 144.16 in Q8.23 */
-    .kd = 1811402457, /* 3.374 in Q2.29 */
-    .jump_max = 1717986918, /* 0.2 in */
-    .stuck_angle = 1374389535, /* 0.005 in */
-    .c0 = 2147479479, /* 0.999998059 in Q0.31 */
-    .c1 = 1092787357, /* 4.85295074e-07 in */
+    .jump_max = 53687091, /* 0.2 in Q3.28 */
+    .stuck_angle = 1342177, /* 0.005 in Q3.28 */
+    .torque_limit = 2097152, /* 8 in Q13.18 */
+    .c1 = 17074802, /* 4.85295074e-07 in */
     .c2 = 1099190408, /* 0.000999707852 in */
-    .c3 = 1098589675, /* 7.6229972e-09 in */
-    .c4 = 2146228883, /* 0.999415705 in Q0.31 */
+    .c3 = 268210, /* 7.6229972e-09 in */
     .c5 = 2134350307, /* 0.000970590148 in */
-    .c6 = 2134350307, /* 0.00388236059 in */
-    .c7 = 2145682958, /* 1.52459944e-05 in */
-    .c8 = 2021169295, /* 0.941180296 in Q0.31 */
-    .c9 = 1254764536, /* 1.16859054 in Q1.30 */
-    .c10 = 2084326472, /* 7.76472118 in Q3.28 */
-    .c11 = 2095393514, /* 0.0304919888 in */
+    .c7 = 16763148, /* 1.52459944e-05 in */
+    .neg_c6 = -33349224, /* -0.00388236059 in */
+    .c11 = 261924189, /* 0.0304919888 in */
+    .neg_c10 = -521081618, /* -7.76472118 in Q5.26 */
+    .neg_c9 = -627382268, /* -1.16859054 in Q2.29 */
     .c12 = 2063839160, /* 1.9221 in Q1.30 */
+    .lead_over_2pi = 174992711, /* 0.00127323954 in */
 };
 
 void pid_init(pid_state_t *st, const pid_params_t *p)
@@ -56,17 +53,17 @@ void pid_reset(pid_state_t *st, const pid_input_t *in)
     const int32_t in_theta = asmcgen_clamp_i32(in->theta, -268435456, 1610612736);
     const int32_t in_omega = asmcgen_clamp_i32(in->omega, -1677721600, 1677721600);
     const int32_t in_force = asmcgen_clamp_i32(in->force, -209715200, 2097152000);
-    const int32_t r23 = asmcgen_sat32(asmcgen_rsr64((int64_t)in_theta, 1));
-    const int32_t r24 = 0;
-    const int32_t r25 = asmcgen_sat32(asmcgen_rsr64((int64_t)in_force, 1));
-    const int32_t r27 = asmcgen_sat32(asmcgen_rsr64(((int64_t)in_force * p->lead_over_2pi), 35));
-    st->pf_pos = r23;
+    const int32_t r4 = asmcgen_rsr32(in_theta, 1);
+    const int32_t r6 = 0;
+    const int32_t r7 = asmcgen_rsr32(in_force, 1);
+    const int32_t r12 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->lead_over_2pi, in_force)), 32); /* in range by construction */
+    st->pf_pos = r4;
     st->pf_vel = in_omega;
-    st->pf_acc = r24;
+    st->pf_acc = r6;
     st->th_prev = in_theta;
-    st->f_prev = r25;
+    st->f_prev = r7;
     st->anchor = in_theta;
-    st->xi = r27;
+    st->xi = r12;
     st->ready = true;
 }
 
@@ -82,68 +79,102 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
         out->status = ASMCGEN_STATUS_NOT_READY;
         return;
     }
-    if ((in->theta < -268435456) || (in->theta > 1610612736)) {
-        status |= ASMCGEN_STATUS_INPUT_RANGE;
+    /* Inputs outside their declared ranges are clamped and flagged. */
+    int32_t in_theta = in->theta;
+    if (in_theta < -268435456) {
+        in_theta = -268435456;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
+    } else if (in_theta > 1610612736) {
+        in_theta = 1610612736;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
     }
-    if ((in->omega < -1677721600) || (in->omega > 1677721600)) {
-        status |= ASMCGEN_STATUS_INPUT_RANGE;
+    int32_t in_omega = in->omega;
+    if (in_omega < -1677721600) {
+        in_omega = -1677721600;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
+    } else if (in_omega > 1677721600) {
+        in_omega = 1677721600;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
     }
-    if ((in->force_ref < 0) || (in->force_ref > 1468006400)) {
-        status |= ASMCGEN_STATUS_INPUT_RANGE;
+    int32_t in_force_ref = in->force_ref;
+    if (in_force_ref < 0) {
+        in_force_ref = 0;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
+    } else if (in_force_ref > 1468006400) {
+        in_force_ref = 1468006400;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
     }
-    if ((in->force < -209715200) || (in->force > 2097152000)) {
-        status |= ASMCGEN_STATUS_INPUT_RANGE;
+    int32_t in_force = in->force;
+    if (in_force < -209715200) {
+        in_force = -209715200;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
+    } else if (in_force > 2097152000) {
+        in_force = 2097152000;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
     }
-    const int32_t in_theta = asmcgen_clamp_i32(in->theta, -268435456, 1610612736);
-    const int32_t in_omega = asmcgen_clamp_i32(in->omega, -1677721600, 1677721600);
-    const int32_t in_force_ref = asmcgen_clamp_i32(in->force_ref, 0, 1468006400);
-    const int32_t in_force = asmcgen_clamp_i32(in->force, -209715200, 2097152000);
     /* Outputs from the present state and inputs, then the next state. */
-    const int32_t t30 = asmcgen_sat32((- (int64_t)in_theta));
-    const int32_t t31 = asmcgen_sat32(asmcgen_rsr64((asmcgen_lsl64((int64_t)st->pf_pos, 1) + (int64_t)t30), 1));
-    const int32_t t32 = asmcgen_sat32(asmcgen_rsr64(((int64_t)st->pf_vel - (int64_t)in_omega), 1));
-    const int32_t t33 = asmcgen_sat32(asmcgen_rsr64((asmcgen_lsl64((int64_t)st->xi, 25) + asmcgen_rsr64((int64_t)p->kd * t32, 2) + (int64_t)p->kp * t31), 31));
-    const int32_t t34 = asmcgen_sat32(asmcgen_rsr64(((int64_t)st->th_prev + (int64_t)t30), 1));
-    const int32_t t35 = asmcgen_abs_sat32(t34);
-    const bool t36 = t35 > (int32_t)asmcgen_rsr64((int64_t)p->jump_max, 5);
-    const bool t37 = st->f_prev == (int32_t)asmcgen_rsr64((int64_t)in_force, 1);
-    const int32_t t38 = asmcgen_sat32(asmcgen_rsr64(((int64_t)st->anchor + (int64_t)t30), 1));
-    const int32_t t39 = asmcgen_abs_sat32(t38);
-    const bool t40 = t39 > (int32_t)asmcgen_rsr64((int64_t)p->stuck_angle, 10);
-    const bool t41 = t37 && t40;
-    const bool t42 = !t36;
-    const int32_t t43 = asmcgen_abs_sat32(t33);
-    const bool t44 = t43 > (int32_t)asmcgen_rsr64((int64_t)p->torque_limit, 7);
-    const bool t45 = t42 && t44;
-    const int32_t t46 = asmcgen_sat32((- (int64_t)p->torque_limit));
-    const int32_t t47 = asmcgen_max_i32((int32_t)asmcgen_rsr64((int64_t)t46, 7), t33);
-    const int32_t t48 = asmcgen_min_i32((int32_t)asmcgen_rsr64((int64_t)p->torque_limit, 7), t47);
-    const int32_t t49 = 0;
-    const int32_t t50 = asmcgen_sat32(asmcgen_rsr64((int64_t)t49, 3));
-    const int32_t t51 = asmcgen_lsl_sat32(t48, 7);
-    const int32_t t52 = t36 ? t50 : t51;
-    const int32_t t53 = asmcgen_sat32(asmcgen_rsr64((asmcgen_rsr64((int64_t)p->c0 * st->pf_pos, 1) + asmcgen_rsr64((int64_t)p->c1 * st->pf_acc, 13) + asmcgen_rsr64((int64_t)p->c2 * st->pf_vel, 7) + asmcgen_rsr64((int64_t)p->c3 * in_force_ref, 20)), 30));
-    const int32_t t54 = t36 ? st->pf_pos : t53;
-    const int32_t t56 = asmcgen_sat32(asmcgen_rsr64((asmcgen_rsr64((int64_t)p->c4 * st->pf_vel, 1) + asmcgen_rsr64((int64_t)p->c5 * st->pf_acc, 6) + asmcgen_rsr64((int64_t)p->c7 * in_force_ref, 13) - asmcgen_rsr64((int64_t)p->c6 * st->pf_pos, 12)), 30));
-    const int32_t t57 = t36 ? st->pf_vel : t56;
-    const int32_t t58 = asmcgen_sat32(asmcgen_rsr64((asmcgen_rsr64((int64_t)p->c11 * in_force_ref, 7) + asmcgen_rsr64((int64_t)p->c8 * st->pf_acc, 1) - asmcgen_rsr64((int64_t)p->c10 * st->pf_pos, 6) - asmcgen_rsr64((int64_t)p->c9 * st->pf_vel, 5)), 30));
-    const int32_t t59 = t36 ? st->pf_acc : t58;
-    const int32_t t60 = t36 ? st->th_prev : in_theta;
-    const int32_t t61 = asmcgen_sat32(asmcgen_rsr64((int64_t)in_force, 1));
-    const int32_t t62 = t37 ? st->anchor : in_theta;
-    const int32_t t64 = asmcgen_sat32(asmcgen_rsr64((asmcgen_lsl64((int64_t)st->xi, 30) + asmcgen_rsr64((int64_t)p->c12 * t31, 2)), 30));
-    const bool t65 = t36 || t45;
-    const int32_t t66 = t65 ? st->xi : t64;
+    const int32_t t13 = asmcgen_rsr32(in_theta, 1);
+    const int32_t t14 = - t13;
+    const int32_t t15 = asmcgen_rsr32(st->pf_pos, 1);
+    const int32_t t16 = asmcgen_rsr32(in_theta, 2);
+    const int32_t t17 = - t16;
+    const int32_t t18 = t15 + t17;
+    const int32_t t20 = asmcgen_rsr32(st->pf_vel, 1);
+    const int32_t t21 = asmcgen_rsr32(in_omega, 1);
+    const int32_t t22 = t20 - t21;
+    const int32_t t28 = asmcgen_rsr32(st->xi, 8);
+    const int32_t t29 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t28, 32) + asmcgen_mul64(p->kd, t22) + asmcgen_mul64(p->kp, t18)), 32); /* in range by construction */
+    const int32_t t30 = asmcgen_rsr32(st->th_prev, 1);
+    const int32_t t31 = t30 + t14;
+    const int32_t t32 = asmcgen_abs32(t31);
+    const bool t35 = t32 > p->jump_max;
+    const bool t36 = st->f_prev == asmcgen_rsr32(in_force, 1);
+    const int32_t t37 = asmcgen_rsr32(st->anchor, 1);
+    const int32_t t38 = t37 + t14;
+    const int32_t t39 = asmcgen_abs32(t38);
+    const bool t42 = t39 > p->stuck_angle;
+    const bool t43 = t36 && t42;
+    const bool t44 = !t35;
+    const int32_t t45 = asmcgen_abs32(t29);
+    const bool t48 = t45 > p->torque_limit;
+    const bool t49 = t44 && t48;
+    const int32_t t51 = -2097152;
+    const int32_t t52 = asmcgen_max_i32(t51, t29);
+    const int32_t t53 = asmcgen_min_i32(p->torque_limit, t52);
+    const int32_t t55 = 0;
+    const int32_t t56 = t35 ? t55 : t53;
+    const int32_t t73 = -266794;
+    const int32_t t75 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t73, st->pf_pos) + asmcgen_mul64(p->c1, st->pf_acc) + asmcgen_mul64(p->c2, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c3, in_force_ref), 1)), 32); /* in range by construction */
+    const int32_t t76 = asmcgen_rsr32(t75, 5);
+    const int32_t t77 = asmcgen_add_sat32(st->pf_pos, t76);
+    const int32_t t78 = t35 ? st->pf_pos : t77;
+    const int32_t t98 = -40152465;
+    const int32_t t101 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t98, st->pf_vel) + asmcgen_mul64(p->c5, st->pf_acc) + asmcgen_mul64(p->c7, in_force_ref) + asmcgen_mul64(p->neg_c6, st->pf_pos)), 32); /* in range by construction */
+    const int32_t t102 = asmcgen_rsr32(t101, 4);
+    const int32_t t103 = asmcgen_add_sat32(st->pf_vel, t102);
+    const int32_t t104 = t35 ? st->pf_vel : t103;
+    const int32_t t126 = -1010514823;
+    const int32_t t129 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c11, in_force_ref) + asmcgen_mul64(t126, st->pf_acc) + asmcgen_mul64(p->neg_c10, st->pf_pos) + asmcgen_mul64(p->neg_c9, st->pf_vel)), 32); /* in range by construction */
+    const int32_t t130 = asmcgen_rsr32(t129, 2);
+    const int32_t t131 = asmcgen_add_sat32(st->pf_acc, t130);
+    const int32_t t132 = t35 ? st->pf_acc : t131;
+    const int32_t t133 = t35 ? st->th_prev : in_theta;
+    const int32_t t134 = asmcgen_rsr32(in_force, 1);
+    const int32_t t135 = t36 ? st->anchor : in_theta;
+    const int32_t t140 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c12, t18)), 32); /* in range by construction */
+    const int32_t t141 = asmcgen_sat32(((int64_t)st->xi + asmcgen_lsl64((int64_t)t140, 1)));
+    const bool t142 = t35 || t49;
+    const int32_t t143 = t142 ? st->xi : t141;
     /* Outputs first: they may read the present state. */
-    out->torque = t52;
+    out->torque = t56;
     out->theta_d = st->pf_pos;
-    out->error = t31;
-    out->status = status | (t36 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t41 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t45 ? ASMCGEN_STATUS_SATURATED : 0u);
-    st->pf_pos = t54;
-    st->pf_vel = t57;
-    st->pf_acc = t59;
-    st->th_prev = t60;
-    st->f_prev = t61;
-    st->anchor = t62;
-    st->xi = t66;
+    out->error = t18;
+    out->status = status | (t35 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t43 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t49 ? ASMCGEN_STATUS_SATURATED : 0u);
+    st->pf_pos = t78;
+    st->pf_vel = t104;
+    st->pf_acc = t132;
+    st->th_prev = t133;
+    st->f_prev = t134;
+    st->anchor = t135;
+    st->xi = t143;
 }

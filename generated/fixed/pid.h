@@ -34,15 +34,15 @@ extern "C" {
 #define PID_FORCE_FRAC_BITS 21
 #define PID_FORCE_TO_RAW(x) ((int32_t)((x) * 2097152 + (((x) >= 0) ? 0.5 : -0.5)))
 #define PID_FORCE_FROM_RAW(r) ((double)(r) / 2097152)
-#define PID_TORQUE_FRAC_BITS 27
-#define PID_TORQUE_TO_RAW(x) ((int32_t)((x) * 134217728 + (((x) >= 0) ? 0.5 : -0.5)))
-#define PID_TORQUE_FROM_RAW(r) ((double)(r) / 134217728)
+#define PID_TORQUE_FRAC_BITS 18
+#define PID_TORQUE_TO_RAW(x) ((int32_t)((x) * 262144 + (((x) >= 0) ? 0.5 : -0.5)))
+#define PID_TORQUE_FROM_RAW(r) ((double)(r) / 262144)
 #define PID_THETA_D_FRAC_BITS 28
 #define PID_THETA_D_TO_RAW(x) ((int32_t)((x) * 268435456 + (((x) >= 0) ? 0.5 : -0.5)))
 #define PID_THETA_D_FROM_RAW(r) ((double)(r) / 268435456)
-#define PID_ERROR_FRAC_BITS 28
-#define PID_ERROR_TO_RAW(x) ((int32_t)((x) * 268435456 + (((x) >= 0) ? 0.5 : -0.5)))
-#define PID_ERROR_FROM_RAW(r) ((double)(r) / 268435456)
+#define PID_ERROR_FRAC_BITS 27
+#define PID_ERROR_TO_RAW(x) ((int32_t)((x) * 134217728 + (((x) >= 0) ? 0.5 : -0.5)))
+#define PID_ERROR_FROM_RAW(r) ((double)(r) / 134217728)
 
 /** Inputs of one step. Declared ranges: outside them an input is clamped and
  *  ASMCGEN_STATUS_INPUT_RANGE is set. */
@@ -55,33 +55,32 @@ typedef struct {
 
 /** Outputs of one step. torque is the command for the current loop; the rest is diagnostics. */
 typedef struct {
-    int32_t torque; /**< [N*m, Q4.27] torque command, saturated */
+    int32_t torque; /**< [N*m, Q13.18] torque command, saturated */
     int32_t theta_d; /**< [rad, Q3.28] angle reference */
-    int32_t error; /**< [rad, Q3.28] angle tracking error theta_d - theta */
+    int32_t error; /**< [rad, Q4.27] angle tracking error theta_d - theta */
     uint32_t status; /**< [1] ASMCGEN_STATUS_* bits */
 } pid_output_t;
 
-/** Parameters, quantised at generation time (round to nearest): constant, may live in flash. */
+/** Parameters, quantised at generation time (round to nearest): constant, may live in flash.
+ *  A parameter used in several formats has one field per format (name_q<frac>); neg_<name>
+ *  holds -name for a subtracted term, so that every product is a multiply-accumulate. */
 typedef struct {
-    int32_t torque_limit; /**< [Q4.27] 8, quantisation error 0 */
-    int32_t lead_over_2pi; /**< [Q-9.40] 0.00127323954, quantisation error 3.5e-13 */
-    int32_t kp; /**< [Q8.23] 144.16, quantisation error 3.3e-08 */
-    int32_t kd; /**< [Q2.29] 3.374, quantisation error 1.6e-10 */
-    int32_t jump_max; /**< [Q-2.33] 0.2, quantisation error 4.7e-11 */
-    int32_t stuck_angle; /**< [Q-7.38] 0.005, quantisation error 1e-12 */
-    int32_t c0; /**< [Q0.31] 0.999998059, quantisation error 1.6e-10 */
-    int32_t c1; /**< [Q-20.51] 4.85295074e-07, quantisation error 6e-17 */
-    int32_t c2; /**< [Q-9.40] 0.000999707852, quantisation error 5e-14 */
-    int32_t c3; /**< [Q-26.57] 7.6229972e-09, quantisation error 2.8e-18 */
-    int32_t c4; /**< [Q0.31] 0.999415705, quantisation error 2.2e-10 */
-    int32_t c5; /**< [Q-10.41] 0.000970590148, quantisation error 4.4e-14 */
-    int32_t c6; /**< [Q-8.39] 0.00388236059, quantisation error 1.8e-13 */
-    int32_t c7; /**< [Q-16.47] 1.52459944e-05, quantisation error 1.4e-15 */
-    int32_t c8; /**< [Q0.31] 0.941180296, quantisation error 7.9e-11 */
-    int32_t c9; /**< [Q1.30] 1.16859054, quantisation error 9.9e-11 */
-    int32_t c10; /**< [Q3.28] 7.76472118, quantisation error 1.5e-09 */
-    int32_t c11; /**< [Q-5.36] 0.0304919888, quantisation error 2e-12 */
-    int32_t c12; /**< [Q1.30] 1.9221, quantisation error 8.3e-11 */
+    int32_t kd; /**< [Q5.26] kd = 3.374, quantisation error 2e-09 */
+    int32_t kp; /**< [Q8.23] kp = 144.16, quantisation error 3.3e-08 */
+    int32_t jump_max; /**< [Q3.28] jump_max = 0.2, quantisation error 7.5e-10 */
+    int32_t stuck_angle; /**< [Q3.28] stuck_angle = 0.005, quantisation error 1e-09 */
+    int32_t torque_limit; /**< [Q13.18] torque_limit = 8, quantisation error 0 */
+    int32_t c1; /**< [Q-14.45] c1 = 4.85295074e-07, quantisation error 1.3e-14 */
+    int32_t c2; /**< [Q-9.40] c2 = 0.000999707852, quantisation error 5e-14 */
+    int32_t c3; /**< [Q-14.45] c3 = 7.6229972e-09, quantisation error 1.1e-14 */
+    int32_t c5; /**< [Q-10.41] c5 = 0.000970590148, quantisation error 4.4e-14 */
+    int32_t c7; /**< [Q-9.40] c7 = 1.52459944e-05, quantisation error 1e-13 */
+    int32_t neg_c6; /**< [Q-2.33] -c6 = -0.00388236059, quantisation error 5.3e-11 */
+    int32_t c11; /**< [Q-2.33] c11 = 0.0304919888, quantisation error 2.7e-11 */
+    int32_t neg_c10; /**< [Q5.26] -c10 = -7.76472118, quantisation error 1.5e-09 */
+    int32_t neg_c9; /**< [Q2.29] -c9 = -1.16859054, quantisation error 9.9e-11 */
+    int32_t c12; /**< [Q1.30] c12 = 1.9221, quantisation error 8.3e-11 */
+    int32_t lead_over_2pi; /**< [Q-6.37] lead_over_2pi = 0.00127323954, quantisation error 3.3e-12 */
 } pid_params_t;
 
 /** State: RAM, one per axis. */

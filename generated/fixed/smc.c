@@ -12,29 +12,26 @@
 #include "smc.h"
 
 const smc_params_t smc_params_default = {
-    .Ts = 1099511628, /* 0.001 in */
-    .torque_limit = 1073741824, /* 8 in Q4.27 */
-    .inertia = 2063876720, /* 0.0300333591 in */
-    .k_sw = 1073741824, /* 0.5 in Q0.31 */
-    .jump_max = 1717986918, /* 0.2 in */
-    .stuck_angle = 1374389535, /* 0.005 in */
-    .c0 = -1166399123, /* -2.17258767 in Q2.29 */
-    .c1 = 1677721600, /* 1600 in Q11.20 */
+    .c1 = 13107200, /* 1600 in Q18.13 */
     .c2 = 1342177280, /* 80 in Q7.24 */
+    .c0 = -291599781, /* -2.17258767 in Q4.27 */
     .c3 = 1612403688, /* 48.0533745 in Q6.25 */
-    .c4 = 1289922950, /* 2.40266873 in Q2.29 */
-    .c5 = 2147479479, /* 0.999998059 in Q0.31 */
-    .c6 = 1092787357, /* 4.85295074e-07 in */
+    .c4 = 322480738, /* 2.40266873 in Q4.27 */
+    .inertia = 128992295, /* 0.0300333591 in */
+    .k_sw = 524288, /* 0.5 in Q11.20 */
+    .jump_max = 53687091, /* 0.2 in Q3.28 */
+    .stuck_angle = 1342177, /* 0.005 in Q3.28 */
+    .torque_limit = 8388608, /* 8 in Q11.20 */
+    .c6 = 17074802, /* 4.85295074e-07 in */
     .c7 = 1099190408, /* 0.000999707852 in */
-    .c8 = 1098589675, /* 7.6229972e-09 in */
-    .c9 = 2146228883, /* 0.999415705 in Q0.31 */
+    .c8 = 268210, /* 7.6229972e-09 in */
     .c10 = 2134350307, /* 0.000970590148 in */
-    .c11 = 2134350307, /* 0.00388236059 in */
-    .c12 = 2145682958, /* 1.52459944e-05 in */
-    .c13 = 2021169295, /* 0.941180296 in Q0.31 */
-    .c14 = 1254764536, /* 1.16859054 in Q1.30 */
-    .c15 = 2084326472, /* 7.76472118 in Q3.28 */
-    .c16 = 2095393514, /* 0.0304919888 in */
+    .c12 = 16763148, /* 1.52459944e-05 in */
+    .neg_c11 = -33349224, /* -0.00388236059 in */
+    .c16 = 261924189, /* 0.0304919888 in */
+    .neg_c14 = -627382268, /* -1.16859054 in Q2.29 */
+    .neg_c15 = -521081618, /* -7.76472118 in Q5.26 */
+    .Ts = 1099511628, /* 0.001 in */
 };
 
 void smc_init(smc_state_t *st, const smc_params_t *p)
@@ -59,17 +56,17 @@ void smc_reset(smc_state_t *st, const smc_input_t *in)
     const int32_t in_theta = asmcgen_clamp_i32(in->theta, -268435456, 1610612736);
     const int32_t in_omega = asmcgen_clamp_i32(in->omega, -1677721600, 1677721600);
     const int32_t in_force = asmcgen_clamp_i32(in->force, -209715200, 2097152000);
-    const int32_t r27 = asmcgen_sat32(asmcgen_rsr64((int64_t)in_theta, 1));
-    const int32_t r28 = 0;
-    const int32_t r29 = asmcgen_sat32(asmcgen_rsr64((int64_t)in_force, 1));
-    const int32_t r30 = 0;
-    st->pf_pos = r27;
+    const int32_t r4 = asmcgen_rsr32(in_theta, 1);
+    const int32_t r6 = 0;
+    const int32_t r7 = asmcgen_rsr32(in_force, 1);
+    const int32_t r8 = 0;
+    st->pf_pos = r4;
     st->pf_vel = in_omega;
-    st->pf_acc = r28;
+    st->pf_acc = r6;
     st->th_prev = in_theta;
-    st->f_prev = r29;
+    st->f_prev = r7;
     st->anchor = in_theta;
-    st->ie = r30;
+    st->ie = r8;
     st->ready = true;
 }
 
@@ -86,70 +83,103 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
         out->status = ASMCGEN_STATUS_NOT_READY;
         return;
     }
-    if ((in->theta < -268435456) || (in->theta > 1610612736)) {
-        status |= ASMCGEN_STATUS_INPUT_RANGE;
+    /* Inputs outside their declared ranges are clamped and flagged. */
+    int32_t in_theta = in->theta;
+    if (in_theta < -268435456) {
+        in_theta = -268435456;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
+    } else if (in_theta > 1610612736) {
+        in_theta = 1610612736;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
     }
-    if ((in->omega < -1677721600) || (in->omega > 1677721600)) {
-        status |= ASMCGEN_STATUS_INPUT_RANGE;
+    int32_t in_omega = in->omega;
+    if (in_omega < -1677721600) {
+        in_omega = -1677721600;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
+    } else if (in_omega > 1677721600) {
+        in_omega = 1677721600;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
     }
-    if ((in->force_ref < 0) || (in->force_ref > 1468006400)) {
-        status |= ASMCGEN_STATUS_INPUT_RANGE;
+    int32_t in_force_ref = in->force_ref;
+    if (in_force_ref < 0) {
+        in_force_ref = 0;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
+    } else if (in_force_ref > 1468006400) {
+        in_force_ref = 1468006400;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
     }
-    if ((in->force < -209715200) || (in->force > 2097152000)) {
-        status |= ASMCGEN_STATUS_INPUT_RANGE;
+    int32_t in_force = in->force;
+    if (in_force < -209715200) {
+        in_force = -209715200;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
+    } else if (in_force > 2097152000) {
+        in_force = 2097152000;
+        status = ASMCGEN_STATUS_INPUT_RANGE;
     }
-    const int32_t in_theta = asmcgen_clamp_i32(in->theta, -268435456, 1610612736);
-    const int32_t in_omega = asmcgen_clamp_i32(in->omega, -1677721600, 1677721600);
-    const int32_t in_force_ref = asmcgen_clamp_i32(in->force_ref, 0, 1468006400);
-    const int32_t in_force = asmcgen_clamp_i32(in->force, -209715200, 2097152000);
     /* Outputs from the present state and inputs, then the next state. */
-    const int32_t t34 = asmcgen_sat32((- (int64_t)in_theta));
-    const int32_t t35 = asmcgen_sat32(asmcgen_rsr64((asmcgen_lsl64((int64_t)st->pf_pos, 1) + (int64_t)t34), 1));
-    const int32_t t36 = asmcgen_sat32(asmcgen_rsr64((asmcgen_lsl64((int64_t)st->pf_vel, 27) - asmcgen_lsl64((int64_t)in_omega, 27) + asmcgen_rsr64((int64_t)p->c1 * st->ie, 6) + (int64_t)p->c2 * t35), 31));
-    const int32_t t37 = asmcgen_sgn_i32(t36);
-    const int32_t t38 = asmcgen_sat32(asmcgen_rsr64((asmcgen_rsr64((int64_t)p->c0 * in_omega, 23) + asmcgen_rsr64((int64_t)p->c3 * t35, 22) + asmcgen_rsr64((int64_t)p->c4 * st->pf_vel, 23) + asmcgen_rsr64((int64_t)p->inertia * st->pf_acc, 25) + (int64_t)p->k_sw * t37), 10));
-    const int32_t t39 = asmcgen_sat32(asmcgen_rsr64(((int64_t)st->th_prev + (int64_t)t34), 1));
-    const int32_t t40 = asmcgen_abs_sat32(t39);
-    const bool t41 = t40 > (int32_t)asmcgen_rsr64((int64_t)p->jump_max, 5);
-    const bool t42 = st->f_prev == (int32_t)asmcgen_rsr64((int64_t)in_force, 1);
-    const int32_t t43 = asmcgen_sat32(asmcgen_rsr64(((int64_t)st->anchor + (int64_t)t34), 1));
-    const int32_t t44 = asmcgen_abs_sat32(t43);
-    const bool t45 = t44 > (int32_t)asmcgen_rsr64((int64_t)p->stuck_angle, 10);
-    const bool t46 = t42 && t45;
-    const bool t47 = !t41;
-    const int32_t t48 = asmcgen_abs_sat32(t38);
-    const bool t49 = t48 > (int32_t)asmcgen_rsr64((int64_t)p->torque_limit, 6);
-    const bool t50 = t47 && t49;
-    const int32_t t51 = asmcgen_sat32((- (int64_t)p->torque_limit));
-    const int32_t t52 = asmcgen_max_i32((int32_t)asmcgen_rsr64((int64_t)t51, 6), t38);
-    const int32_t t53 = asmcgen_min_i32((int32_t)asmcgen_rsr64((int64_t)p->torque_limit, 6), t52);
-    const int32_t t54 = 0;
-    const int32_t t55 = asmcgen_sat32(asmcgen_rsr64((int64_t)t54, 3));
-    const int32_t t56 = asmcgen_lsl_sat32(t53, 6);
-    const int32_t t57 = t41 ? t55 : t56;
-    const int32_t t58 = asmcgen_sat32(asmcgen_rsr64((asmcgen_rsr64((int64_t)p->c5 * st->pf_pos, 1) + asmcgen_rsr64((int64_t)p->c6 * st->pf_acc, 13) + asmcgen_rsr64((int64_t)p->c7 * st->pf_vel, 7) + asmcgen_rsr64((int64_t)p->c8 * in_force_ref, 20)), 30));
-    const int32_t t59 = t41 ? st->pf_pos : t58;
-    const int32_t t61 = asmcgen_sat32(asmcgen_rsr64((asmcgen_rsr64((int64_t)p->c10 * st->pf_acc, 6) + asmcgen_rsr64((int64_t)p->c12 * in_force_ref, 13) + asmcgen_rsr64((int64_t)p->c9 * st->pf_vel, 1) - asmcgen_rsr64((int64_t)p->c11 * st->pf_pos, 12)), 30));
-    const int32_t t62 = t41 ? st->pf_vel : t61;
-    const int32_t t63 = asmcgen_sat32(asmcgen_rsr64((asmcgen_rsr64((int64_t)p->c13 * st->pf_acc, 1) + asmcgen_rsr64((int64_t)p->c16 * in_force_ref, 7) - asmcgen_rsr64((int64_t)p->c14 * st->pf_vel, 5) - asmcgen_rsr64((int64_t)p->c15 * st->pf_pos, 6)), 30));
-    const int32_t t64 = t41 ? st->pf_acc : t63;
-    const int32_t t65 = t41 ? st->th_prev : in_theta;
-    const int32_t t66 = asmcgen_sat32(asmcgen_rsr64((int64_t)in_force, 1));
-    const int32_t t67 = t42 ? st->anchor : in_theta;
-    const int32_t t69 = asmcgen_sat32(asmcgen_rsr64((asmcgen_lsl64((int64_t)st->ie, 29) + asmcgen_rsr64((int64_t)p->Ts * t35, 1)), 29));
-    const bool t70 = t41 || t50;
-    const int32_t t71 = t70 ? st->ie : t69;
+    const int32_t t13 = asmcgen_rsr32(in_theta, 1);
+    const int32_t t14 = - t13;
+    const int32_t t15 = asmcgen_rsr32(st->pf_pos, 1);
+    const int32_t t16 = asmcgen_rsr32(in_theta, 2);
+    const int32_t t17 = - t16;
+    const int32_t t18 = t15 + t17;
+    const int32_t t26 = asmcgen_rsr32(st->pf_vel, 6);
+    const int32_t t27 = asmcgen_rsr32(in_omega, 6);
+    const int32_t t28 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t26, 32) - asmcgen_lsl64((int64_t)t27, 32) + asmcgen_mul64(p->c1, st->ie) + asmcgen_mul64(p->c2, t18)), 32); /* in range by construction */
+    const int32_t t34 = asmcgen_sgn_i32(t28);
+    const int32_t t44 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c0, in_omega) + asmcgen_mul64(p->c3, t18) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_lsl64(asmcgen_mulsgn64(p->k_sw, t34), 32)), 32); /* in range by construction */
+    const int32_t t45 = asmcgen_rsr32(st->th_prev, 1);
+    const int32_t t46 = t45 + t14;
+    const int32_t t47 = asmcgen_abs32(t46);
+    const bool t50 = t47 > p->jump_max;
+    const bool t51 = st->f_prev == asmcgen_rsr32(in_force, 1);
+    const int32_t t52 = asmcgen_rsr32(st->anchor, 1);
+    const int32_t t53 = t52 + t14;
+    const int32_t t54 = asmcgen_abs32(t53);
+    const bool t57 = t54 > p->stuck_angle;
+    const bool t58 = t51 && t57;
+    const bool t59 = !t50;
+    const int32_t t60 = asmcgen_abs32(t44);
+    const bool t63 = t60 > p->torque_limit;
+    const bool t64 = t59 && t63;
+    const int32_t t66 = -8388608;
+    const int32_t t67 = asmcgen_max_i32(t66, t44);
+    const int32_t t68 = asmcgen_min_i32(p->torque_limit, t67);
+    const int32_t t70 = 0;
+    const int32_t t71 = t50 ? t70 : t68;
+    const int32_t t88 = -266794;
+    const int32_t t90 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t88, st->pf_pos) + asmcgen_mul64(p->c6, st->pf_acc) + asmcgen_mul64(p->c7, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c8, in_force_ref), 1)), 32); /* in range by construction */
+    const int32_t t91 = asmcgen_rsr32(t90, 5);
+    const int32_t t92 = asmcgen_add_sat32(st->pf_pos, t91);
+    const int32_t t93 = t50 ? st->pf_pos : t92;
+    const int32_t t114 = -40152465;
+    const int32_t t116 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c10, st->pf_acc) + asmcgen_mul64(p->c12, in_force_ref) + asmcgen_mul64(t114, st->pf_vel) + asmcgen_mul64(p->neg_c11, st->pf_pos)), 32); /* in range by construction */
+    const int32_t t117 = asmcgen_rsr32(t116, 4);
+    const int32_t t118 = asmcgen_add_sat32(st->pf_vel, t117);
+    const int32_t t119 = t50 ? st->pf_vel : t118;
+    const int32_t t140 = -1010514823;
+    const int32_t t144 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t140, st->pf_acc) + asmcgen_mul64(p->c16, in_force_ref) + asmcgen_mul64(p->neg_c14, st->pf_vel) + asmcgen_mul64(p->neg_c15, st->pf_pos)), 32); /* in range by construction */
+    const int32_t t145 = asmcgen_rsr32(t144, 2);
+    const int32_t t146 = asmcgen_add_sat32(st->pf_acc, t145);
+    const int32_t t147 = t50 ? st->pf_acc : t146;
+    const int32_t t148 = t50 ? st->th_prev : in_theta;
+    const int32_t t149 = asmcgen_rsr32(in_force, 1);
+    const int32_t t150 = t51 ? st->anchor : in_theta;
+    const int32_t t156 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->Ts, t18)), 32); /* in range by construction */
+    const int32_t t157 = asmcgen_sat32(((int64_t)st->ie + asmcgen_lsl64((int64_t)t156, 3)));
+    const bool t158 = t50 || t64;
+    const int32_t t159 = t158 ? st->ie : t157;
     /* Outputs first: they may read the present state. */
-    out->torque = t57;
+    out->torque = t71;
     out->theta_d = st->pf_pos;
-    out->error = t35;
-    out->s = t36;
-    out->status = status | (t41 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t46 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t50 ? ASMCGEN_STATUS_SATURATED : 0u);
-    st->pf_pos = t59;
-    st->pf_vel = t62;
-    st->pf_acc = t64;
-    st->th_prev = t65;
-    st->f_prev = t66;
-    st->anchor = t67;
-    st->ie = t71;
+    out->error = t18;
+    out->s = t28;
+    out->status = status | (t50 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t58 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t64 ? ASMCGEN_STATUS_SATURATED : 0u);
+    st->pf_pos = t93;
+    st->pf_vel = t119;
+    st->pf_acc = t147;
+    st->th_prev = t148;
+    st->f_prev = t149;
+    st->anchor = t150;
+    st->ie = t159;
 }

@@ -34,18 +34,18 @@ extern "C" {
 #define SMC_FORCE_FRAC_BITS 21
 #define SMC_FORCE_TO_RAW(x) ((int32_t)((x) * 2097152 + (((x) >= 0) ? 0.5 : -0.5)))
 #define SMC_FORCE_FROM_RAW(r) ((double)(r) / 2097152)
-#define SMC_TORQUE_FRAC_BITS 27
-#define SMC_TORQUE_TO_RAW(x) ((int32_t)((x) * 134217728 + (((x) >= 0) ? 0.5 : -0.5)))
-#define SMC_TORQUE_FROM_RAW(r) ((double)(r) / 134217728)
+#define SMC_TORQUE_FRAC_BITS 20
+#define SMC_TORQUE_TO_RAW(x) ((int32_t)((x) * 1048576 + (((x) >= 0) ? 0.5 : -0.5)))
+#define SMC_TORQUE_FROM_RAW(r) ((double)(r) / 1048576)
 #define SMC_THETA_D_FRAC_BITS 28
 #define SMC_THETA_D_TO_RAW(x) ((int32_t)((x) * 268435456 + (((x) >= 0) ? 0.5 : -0.5)))
 #define SMC_THETA_D_FROM_RAW(r) ((double)(r) / 268435456)
-#define SMC_ERROR_FRAC_BITS 28
-#define SMC_ERROR_TO_RAW(x) ((int32_t)((x) * 268435456 + (((x) >= 0) ? 0.5 : -0.5)))
-#define SMC_ERROR_FROM_RAW(r) ((double)(r) / 268435456)
-#define SMC_S_FRAC_BITS 21
-#define SMC_S_TO_RAW(x) ((int32_t)((x) * 2097152 + (((x) >= 0) ? 0.5 : -0.5)))
-#define SMC_S_FROM_RAW(r) ((double)(r) / 2097152)
+#define SMC_ERROR_FRAC_BITS 27
+#define SMC_ERROR_TO_RAW(x) ((int32_t)((x) * 134217728 + (((x) >= 0) ? 0.5 : -0.5)))
+#define SMC_ERROR_FROM_RAW(r) ((double)(r) / 134217728)
+#define SMC_S_FRAC_BITS 19
+#define SMC_S_TO_RAW(x) ((int32_t)((x) * 524288 + (((x) >= 0) ? 0.5 : -0.5)))
+#define SMC_S_FROM_RAW(r) ((double)(r) / 524288)
 
 /** Inputs of one step. Declared ranges: outside them an input is clamped and
  *  ASMCGEN_STATUS_INPUT_RANGE is set. */
@@ -58,38 +58,37 @@ typedef struct {
 
 /** Outputs of one step. torque is the command for the current loop; the rest is diagnostics. */
 typedef struct {
-    int32_t torque; /**< [N*m, Q4.27] torque command, saturated */
+    int32_t torque; /**< [N*m, Q11.20] torque command, saturated */
     int32_t theta_d; /**< [rad, Q3.28] angle reference */
-    int32_t error; /**< [rad, Q3.28] angle tracking error theta_d - theta */
-    int32_t s; /**< [rad/s, Q10.21] sliding variable */
+    int32_t error; /**< [rad, Q4.27] angle tracking error theta_d - theta */
+    int32_t s; /**< [rad/s, Q12.19] sliding variable */
     uint32_t status; /**< [1] ASMCGEN_STATUS_* bits */
 } smc_output_t;
 
-/** Parameters, quantised at generation time (round to nearest): constant, may live in flash. */
+/** Parameters, quantised at generation time (round to nearest): constant, may live in flash.
+ *  A parameter used in several formats has one field per format (name_q<frac>); neg_<name>
+ *  holds -name for a subtracted term, so that every product is a multiply-accumulate. */
 typedef struct {
-    int32_t Ts; /**< [Q-9.40] 0.001, quantisation error 2e-13 */
-    int32_t torque_limit; /**< [Q4.27] 8, quantisation error 0 */
-    int32_t inertia; /**< [Q-5.36] 0.0300333591, quantisation error 1.8e-12 */
-    int32_t k_sw; /**< [Q0.31] 0.5, quantisation error 0 */
-    int32_t jump_max; /**< [Q-2.33] 0.2, quantisation error 4.7e-11 */
-    int32_t stuck_angle; /**< [Q-7.38] 0.005, quantisation error 1e-12 */
-    int32_t c0; /**< [Q2.29] -2.17258767, quantisation error 3.8e-10 */
-    int32_t c1; /**< [Q11.20] 1600, quantisation error 0 */
-    int32_t c2; /**< [Q7.24] 80, quantisation error 0 */
-    int32_t c3; /**< [Q6.25] 48.0533745, quantisation error 1.2e-08 */
-    int32_t c4; /**< [Q2.29] 2.40266873, quantisation error 1.5e-10 */
-    int32_t c5; /**< [Q0.31] 0.999998059, quantisation error 1.6e-10 */
-    int32_t c6; /**< [Q-20.51] 4.85295074e-07, quantisation error 6e-17 */
-    int32_t c7; /**< [Q-9.40] 0.000999707852, quantisation error 5e-14 */
-    int32_t c8; /**< [Q-26.57] 7.6229972e-09, quantisation error 2.8e-18 */
-    int32_t c9; /**< [Q0.31] 0.999415705, quantisation error 2.2e-10 */
-    int32_t c10; /**< [Q-10.41] 0.000970590148, quantisation error 4.4e-14 */
-    int32_t c11; /**< [Q-8.39] 0.00388236059, quantisation error 1.8e-13 */
-    int32_t c12; /**< [Q-16.47] 1.52459944e-05, quantisation error 1.4e-15 */
-    int32_t c13; /**< [Q0.31] 0.941180296, quantisation error 7.9e-11 */
-    int32_t c14; /**< [Q1.30] 1.16859054, quantisation error 9.9e-11 */
-    int32_t c15; /**< [Q3.28] 7.76472118, quantisation error 1.5e-09 */
-    int32_t c16; /**< [Q-5.36] 0.0304919888, quantisation error 2e-12 */
+    int32_t c1; /**< [Q18.13] c1 = 1600, quantisation error 0 */
+    int32_t c2; /**< [Q7.24] c2 = 80, quantisation error 0 */
+    int32_t c0; /**< [Q4.27] c0 = -2.17258767, quantisation error 1.5e-09 */
+    int32_t c3; /**< [Q6.25] c3 = 48.0533745, quantisation error 1.2e-08 */
+    int32_t c4; /**< [Q4.27] c4 = 2.40266873, quantisation error 3.6e-09 */
+    int32_t inertia; /**< [Q-1.32] inertia = 0.0300333591, quantisation error 1.8e-12 */
+    int32_t k_sw; /**< [Q11.20] k_sw = 0.5, quantisation error 0 */
+    int32_t jump_max; /**< [Q3.28] jump_max = 0.2, quantisation error 7.5e-10 */
+    int32_t stuck_angle; /**< [Q3.28] stuck_angle = 0.005, quantisation error 1e-09 */
+    int32_t torque_limit; /**< [Q11.20] torque_limit = 8, quantisation error 0 */
+    int32_t c6; /**< [Q-14.45] c6 = 4.85295074e-07, quantisation error 1.3e-14 */
+    int32_t c7; /**< [Q-9.40] c7 = 0.000999707852, quantisation error 5e-14 */
+    int32_t c8; /**< [Q-14.45] c8 = 7.6229972e-09, quantisation error 1.1e-14 */
+    int32_t c10; /**< [Q-10.41] c10 = 0.000970590148, quantisation error 4.4e-14 */
+    int32_t c12; /**< [Q-9.40] c12 = 1.52459944e-05, quantisation error 1e-13 */
+    int32_t neg_c11; /**< [Q-2.33] -c11 = -0.00388236059, quantisation error 5.3e-11 */
+    int32_t c16; /**< [Q-2.33] c16 = 0.0304919888, quantisation error 2.7e-11 */
+    int32_t neg_c14; /**< [Q2.29] -c14 = -1.16859054, quantisation error 9.9e-11 */
+    int32_t neg_c15; /**< [Q5.26] -c15 = -7.76472118, quantisation error 1.5e-09 */
+    int32_t Ts; /**< [Q-9.40] Ts = 0.001, quantisation error 2e-13 */
 } smc_params_t;
 
 /** State: RAM, one per axis. */

@@ -10,7 +10,12 @@
 
 #include "pid.h"
 
+#if defined(__GNUC__)
+/* one VABS (or a sign-bit clear), no library call */
+static inline float pid_abs(float x) { return __builtin_fabsf(x); }
+#else
 static inline float pid_abs(float x) { return (x < 0.0f) ? -x : x; }
+#endif
 static inline float pid_min(float a, float b) { return (a < b) ? a : b; }
 static inline float pid_max(float a, float b) { return (a > b) ? a : b; }
 /* x - x is 0 for every finite x and NaN for NaN and +-inf (no <math.h> needed). */
@@ -101,21 +106,22 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
         pid_fault(out, ASMCGEN_STATUS_NOT_READY);
         return;
     }
-    if (!pid_finite((in->theta - in->theta) + (in->omega - in->omega) + (in->force_ref - in->force_ref) + (in->force - in->force))) {
-        pid_fault(out, ASMCGEN_STATUS_INPUT_FAULT);
-        return;
-    }
-    /* Inputs outside their declared ranges are clamped and flagged. */
+    /* One comparison per bound: NaN fails every one, so an input that is not finite or is
+     * outside its declared range takes the slow path, the common case none. */
     pid_input_t g = *in;
     uint32_t status = 0u;
-    if (g.theta < -0.5f) { g.theta = -0.5f; status |= ASMCGEN_STATUS_INPUT_RANGE; }
-    if (g.theta > 3.0f) { g.theta = 3.0f; status |= ASMCGEN_STATUS_INPUT_RANGE; }
-    if (g.omega < -50.0f) { g.omega = -50.0f; status |= ASMCGEN_STATUS_INPUT_RANGE; }
-    if (g.omega > 50.0f) { g.omega = 50.0f; status |= ASMCGEN_STATUS_INPUT_RANGE; }
-    if (g.force_ref < 0.0f) { g.force_ref = 0.0f; status |= ASMCGEN_STATUS_INPUT_RANGE; }
-    if (g.force_ref > 700.0f) { g.force_ref = 700.0f; status |= ASMCGEN_STATUS_INPUT_RANGE; }
-    if (g.force < -100.0f) { g.force = -100.0f; status |= ASMCGEN_STATUS_INPUT_RANGE; }
-    if (g.force > 1000.0f) { g.force = 1000.0f; status |= ASMCGEN_STATUS_INPUT_RANGE; }
+    if (!((g.theta >= -0.5f) && (g.theta <= 3.0f) && (g.omega >= -50.0f) && (g.omega <= 50.0f) && (g.force_ref >= 0.0f) && (g.force_ref <= 700.0f) && (g.force >= -100.0f) && (g.force <= 1000.0f))) {
+        if (!pid_finite((g.theta - g.theta) + (g.omega - g.omega) + (g.force_ref - g.force_ref) + (g.force - g.force))) {
+            pid_fault(out, ASMCGEN_STATUS_INPUT_FAULT);
+            return;
+        }
+        /* finite, so some input is outside its range: clamp and flag */
+        g.theta = pid_min(pid_max(g.theta, -0.5f), 3.0f);
+        g.omega = pid_min(pid_max(g.omega, -50.0f), 50.0f);
+        g.force_ref = pid_min(pid_max(g.force_ref, 0.0f), 700.0f);
+        g.force = pid_min(pid_max(g.force, -100.0f), 1000.0f);
+        status = ASMCGEN_STATUS_INPUT_RANGE;
+    }
     /* Outputs from the present state and inputs, then the next state. */
     const float w0 = -g.theta;
     const float w1 = st->pf_pos + w0;
@@ -133,18 +139,11 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     const float f_prev_next = g.force;
     const float anchor_next = ((st->f_prev == g.force) ? (st->anchor) : (g.theta));
     const float xi_next = ((y_encoder_fault || y_saturated) ? (st->xi) : (p->c12*w1 + st->xi));
-    /* One test for all results: x - x is 0 for finite x and NaN otherwise, and a sum of zeros
-     * and NaNs is zero only if every term is zero. */
-    if (!pid_finite((y_torque - y_torque) +
-(y_theta_d - y_theta_d) +
-(y_error - y_error) +
-(pf_pos_next - pf_pos_next) +
-(pf_vel_next - pf_vel_next) +
-(pf_acc_next - pf_acc_next) +
-(th_prev_next - th_prev_next) +
-(f_prev_next - f_prev_next) +
-(anchor_next - anchor_next) +
-(xi_next - xi_next))) {
+    /* One test for what the step stores and the torque (the other outputs come from the
+     * present state, tested when it was stored, and the clamped inputs): a sum with a NaN or
+     * an infinity in it is not finite; finite terms of the size a state can reach cannot
+     * overflow it. */
+    if (!pid_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + th_prev_next + f_prev_next + anchor_next + xi_next)) {
         pid_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
         return;
     }

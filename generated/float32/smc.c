@@ -10,12 +10,18 @@
 
 #include "smc.h"
 
+#if defined(__GNUC__)
+/* one VABS (or a sign-bit clear), no library call */
+static inline float smc_abs(float x) { return __builtin_fabsf(x); }
+#else
 static inline float smc_abs(float x) { return (x < 0.0f) ? -x : x; }
+#endif
 static inline float smc_min(float a, float b) { return (a < b) ? a : b; }
 static inline float smc_max(float a, float b) { return (a > b) ? a : b; }
-static inline float smc_sgn(float x)
+/* y * sgn(x) as a selection: y, -y or 0, the same values as the product */
+static inline float smc_mulsgn(float y, float x)
 {
-    return (x > 0.0f) ? 1.0f : ((x < 0.0f) ? -1.0f : 0.0f);
+    return (x > 0.0f) ? y : ((x < 0.0f) ? -y : 0.0f);
 }
 /* x - x is 0 for every finite x and NaN for NaN and +-inf (no <math.h> needed). */
 static inline bool smc_finite(float x) { return (x - x) == 0.0f; }
@@ -109,26 +115,27 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
         smc_fault(out, ASMCGEN_STATUS_NOT_READY);
         return;
     }
-    if (!smc_finite((in->theta - in->theta) + (in->omega - in->omega) + (in->force_ref - in->force_ref) + (in->force - in->force))) {
-        smc_fault(out, ASMCGEN_STATUS_INPUT_FAULT);
-        return;
-    }
-    /* Inputs outside their declared ranges are clamped and flagged. */
+    /* One comparison per bound: NaN fails every one, so an input that is not finite or is
+     * outside its declared range takes the slow path, the common case none. */
     smc_input_t g = *in;
     uint32_t status = 0u;
-    if (g.theta < -0.5f) { g.theta = -0.5f; status |= ASMCGEN_STATUS_INPUT_RANGE; }
-    if (g.theta > 3.0f) { g.theta = 3.0f; status |= ASMCGEN_STATUS_INPUT_RANGE; }
-    if (g.omega < -50.0f) { g.omega = -50.0f; status |= ASMCGEN_STATUS_INPUT_RANGE; }
-    if (g.omega > 50.0f) { g.omega = 50.0f; status |= ASMCGEN_STATUS_INPUT_RANGE; }
-    if (g.force_ref < 0.0f) { g.force_ref = 0.0f; status |= ASMCGEN_STATUS_INPUT_RANGE; }
-    if (g.force_ref > 700.0f) { g.force_ref = 700.0f; status |= ASMCGEN_STATUS_INPUT_RANGE; }
-    if (g.force < -100.0f) { g.force = -100.0f; status |= ASMCGEN_STATUS_INPUT_RANGE; }
-    if (g.force > 1000.0f) { g.force = 1000.0f; status |= ASMCGEN_STATUS_INPUT_RANGE; }
+    if (!((g.theta >= -0.5f) && (g.theta <= 3.0f) && (g.omega >= -50.0f) && (g.omega <= 50.0f) && (g.force_ref >= 0.0f) && (g.force_ref <= 700.0f) && (g.force >= -100.0f) && (g.force <= 1000.0f))) {
+        if (!smc_finite((g.theta - g.theta) + (g.omega - g.omega) + (g.force_ref - g.force_ref) + (g.force - g.force))) {
+            smc_fault(out, ASMCGEN_STATUS_INPUT_FAULT);
+            return;
+        }
+        /* finite, so some input is outside its range: clamp and flag */
+        g.theta = smc_min(smc_max(g.theta, -0.5f), 3.0f);
+        g.omega = smc_min(smc_max(g.omega, -50.0f), 50.0f);
+        g.force_ref = smc_min(smc_max(g.force_ref, 0.0f), 700.0f);
+        g.force = smc_min(smc_max(g.force, -100.0f), 1000.0f);
+        status = ASMCGEN_STATUS_INPUT_RANGE;
+    }
     /* Outputs from the present state and inputs, then the next state. */
     const float w0 = -g.theta;
     const float w1 = st->pf_pos + w0;
     const float w2 = p->c1*st->ie + p->c2*w1 - g.omega + st->pf_vel;
-    const float w3 = p->c0*g.omega + p->c3*w1 + p->c4*st->pf_vel + p->inertia*st->pf_acc + p->k_sw*smc_sgn(w2);
+    const float w3 = p->c0*g.omega + p->c3*w1 + p->c4*st->pf_vel + p->inertia*st->pf_acc + smc_mulsgn(p->k_sw, w2);
     const bool y_encoder_fault = smc_abs(st->th_prev + w0) > p->jump_max;
     const bool y_load_cell_fault = g.force == st->f_prev && smc_abs(st->anchor + w0) > p->stuck_angle;
     const bool y_saturated = (!y_encoder_fault) && smc_abs(w3) > p->torque_limit;
@@ -143,19 +150,11 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
     const float f_prev_next = g.force;
     const float anchor_next = ((st->f_prev == g.force) ? (st->anchor) : (g.theta));
     const float ie_next = ((y_encoder_fault || y_saturated) ? (st->ie) : (p->Ts*w1 + st->ie));
-    /* One test for all results: x - x is 0 for finite x and NaN otherwise, and a sum of zeros
-     * and NaNs is zero only if every term is zero. */
-    if (!smc_finite((y_torque - y_torque) +
-(y_theta_d - y_theta_d) +
-(y_error - y_error) +
-(y_s - y_s) +
-(pf_pos_next - pf_pos_next) +
-(pf_vel_next - pf_vel_next) +
-(pf_acc_next - pf_acc_next) +
-(th_prev_next - th_prev_next) +
-(f_prev_next - f_prev_next) +
-(anchor_next - anchor_next) +
-(ie_next - ie_next))) {
+    /* One test for what the step stores and the torque (the other outputs come from the
+     * present state, tested when it was stored, and the clamped inputs): a sum with a NaN or
+     * an infinity in it is not finite; finite terms of the size a state can reach cannot
+     * overflow it. */
+    if (!smc_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + th_prev_next + f_prev_next + anchor_next + ie_next)) {
         smc_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
         return;
     }
