@@ -13,11 +13,19 @@ def _ref(n: Node) -> str:
     return n.id  # states are st->x, parameters p->x, everything else a local
 
 
+def _rsr32(expr: str, hi: int, s: int) -> str:
+    """Rounding right shift of an int32 whose largest value is ``hi``: adding the half first
+    (two instructions) where that cannot overflow, the overflow-free form otherwise."""
+    if hi + (1 << (s - 1)) <= 2**31 - 1:
+        return f"asmcgen_rsr32_small({expr}, {s})"
+    return f"asmcgen_rsr32({expr}, {s})"
+
+
 def _aligned32(n: Node, frac: int) -> str:
     """Node value at a coarser or equal frac, as an int32 expression."""
     if n.frac == frac:
         return _ref(n)
-    return f"asmcgen_rsr32({_ref(n)}, {n.frac - frac})"
+    return _rsr32(_ref(n), n.rhi, n.frac - frac)
 
 
 def _align64(expr: str, f_from: int, f_to: int) -> str:
@@ -56,14 +64,14 @@ def _sum_statement(n: Node, g) -> str:
         if wide:
             expr = _align64(expr, f, n.acc_frac)
         elif f > n.acc_frac:
-            expr = f"asmcgen_rsr32({expr}, {f - n.acc_frac})"
+            expr = _rsr32(expr, pre(a, b), f - n.acc_frac)
         elif f < n.acc_frac:
             expr = f"{expr} * {1 << (n.acc_frac - f)}"
         parts.append(("-" if sign < 0 else "+", expr))
     acc = " ".join(f"{s} {e}" for s, e in parts)
     acc = acc[2:] if acc.startswith("+ ") else acc
     if not wide:
-        value = acc if n.acc_frac == n.frac else f"asmcgen_rsr32({acc}, {n.acc_frac - n.frac})"
+        value = acc if n.acc_frac == n.frac else _rsr32(acc, n.mag, n.acc_frac - n.frac)
         return f"const int32_t {n.id} = {value};"
     value = _align64("(" + acc + ")", n.acc_frac, n.frac)
     if n.sat:
@@ -80,7 +88,7 @@ def _statement(n: Node, by_id: dict[str, Node]) -> str:
     if n.op == "convert":
         a = g(n.args[0])
         if a.frac > n.frac:
-            return f"const int32_t {n.id} = asmcgen_rsr32({_ref(a)}, {a.frac - n.frac});"
+            return f"const int32_t {n.id} = {_rsr32(_ref(a), a.rhi, a.frac - n.frac)};"
         return f"const int32_t {n.id} = asmcgen_lsl_sat32({_ref(a)}, {n.frac - a.frac});"
     if n.op in ("min", "max"):
         a, b = (g(x) for x in n.args)

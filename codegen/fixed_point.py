@@ -252,6 +252,7 @@ class _Lowering:
         self.prefix = prefix
         self.by_id: dict[str, Node] = {}
         self.shared = shared  # named (param, frac) nodes, shared by the step and the reset
+        self.delta_fracs: dict[str, int] = {}  # state update x + delta: the delta's frac
 
     def add(self, node: Node) -> str:
         self.nodes.append(node)
@@ -326,7 +327,15 @@ class _Lowering:
         # normalise: coefficient first; coefficient products folded
         kinds: list[tuple[int, str | None, str | None]] = []  # (sign, coef, node)
         const = 0.0
-        for sign, a, b in terms:
+        flat = []
+        for sign, a, b in terms:  # a node that is itself a sum of nodes: its terms, inline
+            na = self.n(a)
+            if b is None and na.op == "sum" and all(y is None and not self.is_coef(x)
+                                                    for _, x, y in na.src):
+                flat.extend((sign * s2, x, None) for s2, x, _ in na.src)
+            else:
+                flat.append((sign, a, b))
+        for sign, a, b in flat:
             if b is not None and self.is_coef(b) and not self.is_coef(a):
                 a, b = b, a
             if self.is_coef(a) and (b is None or self.is_coef(b)):
@@ -453,6 +462,7 @@ class _Lowering:
         delta = self.sum(rest, max_frac=frac + DELTA_BITS)
         if self.n(delta).op == "coef":
             return None
+        self.delta_fracs[own] = min(self.delta_fracs.get(own, MAX_FRAC), self.n(delta).frac)
         if self.n(delta).frac > frac:
             delta = self.convert(delta, frac)
         return self.sum([(1, own, None), (1, delta, None)], frac=frac)
@@ -871,45 +881,54 @@ def build_program(system: DiscreteSystem, values: Mapping[str, float],
                                rlo=i["lo_raw"], rhi=i["hi_raw"]))
             low.symbols[i["name"]] = nid
 
-    states = []
-    for s in system.states:
-        iv, source = ranges[s.name]
-        frac = frac_for(iv.mag, margin)
-        states.append({"name": s.name, "unit": s.unit, "doc": s.doc, "frac": frac, "range": iv,
-                       "source": source, "envelope": envelope[s.name]})
-    state_frac = {s["name"]: s["frac"] for s in states}
+    # A state updated as x + delta never uses bits finer than its delta: when the delta comes
+    # out coarser (its coefficient cannot reach the state's resolution), the state takes the
+    # delta's format and the program is lowered again, so the update is one 32-bit addition.
+    frac_cap: dict[str, int] = {}
+    for _ in range(4):
+        states = []
+        for s in system.states:
+            iv, source = ranges[s.name]
+            frac = min(frac_for(iv.mag, margin), frac_cap.get(s.name, MAX_FRAC))
+            states.append({"name": s.name, "unit": s.unit, "doc": s.doc, "frac": frac, "range": iv,
+                           "source": source, "envelope": envelope[s.name]})
+        state_frac = {s["name"]: s["frac"] for s in states}
 
-    low = start("t")
-    add_inputs(low)
-    for s in states:
-        nid = low.add(Node(f"st->{s['name']}", "state", s["frac"], s["range"],
-                           err=2.0 ** -(s["frac"] + 1), name=s["name"]))
-        low.symbols[s["name"]] = nid
-    outputs, next_state, flags = [], {}, {}
-    out_names = {o.name for o in system.outputs}
-    flag_names = {f.name for f in system.flags}
-    for sym, expr in system.step:
-        name = sym.name
-        if name.endswith("_next") and name[:-5] in state_frac:
-            st = name[:-5]
-            nid = low.lower_at(expr, state_frac[st], own=f"st->{st}")
-            next_state[st] = nid
-        else:
-            nid = low.lower(expr)
-            if name in out_names:
-                outputs.append({"name": name[2:], "node": nid})
-            if name in flag_names:
-                flags[name[2:]] = nid
-        low.symbols[name] = nid
-    step_nodes = low.nodes
+        low = start("t")
+        add_inputs(low)
+        for s in states:
+            nid = low.add(Node(f"st->{s['name']}", "state", s["frac"], s["range"],
+                               err=2.0 ** -(s["frac"] + 1), name=s["name"]))
+            low.symbols[s["name"]] = nid
+        outputs, next_state, flags = [], {}, {}
+        out_names = {o.name for o in system.outputs}
+        flag_names = {f.name for f in system.flags}
+        for sym, expr in system.step:
+            name = sym.name
+            if name.endswith("_next") and name[:-5] in state_frac:
+                st = name[:-5]
+                nid = low.lower_at(expr, state_frac[st], own=f"st->{st}")
+                next_state[st] = nid
+            else:
+                nid = low.lower(expr)
+                if name in out_names:
+                    outputs.append({"name": name[2:], "node": nid})
+                if name in flag_names:
+                    flags[name[2:]] = nid
+            low.symbols[name] = nid
+        step_nodes = low.nodes
 
-    rlow = start("r")
-    add_inputs(rlow)
-    reset_state = {}
-    for sym, expr in system.reset:
-        frac = state_frac[sym.name]
-        nid = rlow.lower_at(expr, frac)
-        reset_state[sym.name] = nid
+        rlow = start("r")
+        add_inputs(rlow)
+        reset_state = {}
+        for sym, expr in system.reset:
+            frac = state_frac[sym.name]
+            nid = rlow.lower_at(expr, frac)
+            reset_state[sym.name] = nid
+        coarser = {k[4:]: v for k, v in low.delta_fracs.items() if v < state_frac[k[4:]]}
+        if not coarser:
+            break
+        frac_cap.update(coarser)
     step_roots = [o["node"] for o in outputs] + list(next_state.values()) + list(flags.values())
     step_live = _live(step_nodes, step_roots)
     reset_live = _live(rlow.nodes, reset_state.values())

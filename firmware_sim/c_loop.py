@@ -38,10 +38,11 @@ def plant_rhs_c() -> tuple[str, str]:
     """C expressions of omega' and T_m' from the SymPy model, over pp->... and locals."""
     s = {n: sp.Symbol(n, real=True) for n in PLANT_FIELDS}
     theta, omega, torque, t, cmd = sp.symbols("theta omega torque t cmd", real=True)
+    sw, cw = sp.symbols("sw cw", real=True)  # sin and cos of wav_w*t, computed once per time
     r = s["r"]
     v = r * omega
-    delta = r * theta - s["wav_a"] * sp.sin(s["wav_w"] * t)
-    vrel = v - s["wav_a"] * s["wav_w"] * sp.cos(s["wav_w"] * t)
+    delta = r * theta - s["wav_a"] * sw
+    vrel = v - s["wav_a"] * s["wav_w"] * cw
     force = sp.Piecewise((sp.Max(0, s["kc"] * delta + s["cc"] * vrel), delta > 0), (0, True))
     friction = s["fc"] * sp.tanh(v * s["inv_vs"])
     derived = derive_plant()
@@ -66,8 +67,10 @@ PLANT_C = r"""
 #include <stdint.h>
 #include "loop.h"
 
-static void rhs(const plant_params_t *pp, double t, double theta, double omega, double torque,
-                double cmd, double *dth, double *dom, double *dtq)
+/* sw, cw: sin and cos of the waviness phase wav_w*t (the caller evaluates them once per time
+   point; without waviness they are 0 and 1 and wav_a is 0, so the terms vanish exactly) */
+static void rhs(const plant_params_t *pp, double t, double sw, double cw, double theta,
+                double omega, double torque, double cmd, double *dth, double *dom, double *dtq)
 {{
     *dth = omega;
     *dom = {domega};
@@ -92,14 +95,23 @@ static void advance(const plant_params_t *pp, double t, double ts, int substeps,
     const double h = ts / substeps, h2 = 0.5 * h, h6 = h / 6.0;
     double th = *theta, om = *omega, tq = *torque;
     cmd = cmd > pp->tmax ? pp->tmax : (cmd < -pp->tmax ? -pp->tmax : cmd);
+    const int wavy = pp->wav_a != 0.0;
+    double s0 = 0.0, c0 = 1.0;
     if (pp->inv_tau == 0.0) tq = cmd;
+    if (wavy) {{ s0 = sin(pp->wav_w * t); c0 = cos(pp->wav_w * t); }}
     for (int k = 0; k < substeps; ++k) {{
         const double tk = t + k * h, tm = tk + h2;
         double a1, b1, c1, a2, b2, c2, a3, b3, c3, a4, b4, c4;
-        rhs(pp, tk, th, om, tq, cmd, &a1, &b1, &c1);
-        rhs(pp, tm, th + h2 * a1, om + h2 * b1, tq + h2 * c1, cmd, &a2, &b2, &c2);
-        rhs(pp, tm, th + h2 * a2, om + h2 * b2, tq + h2 * c2, cmd, &a3, &b3, &c3);
-        rhs(pp, tk + h, th + h * a3, om + h * b3, tq + h * c3, cmd, &a4, &b4, &c4);
+        double sm = 0.0, cm = 1.0, s1 = 0.0, c1w = 1.0;
+        if (wavy) {{
+            if (k > 0) {{ s0 = sin(pp->wav_w * tk); c0 = cos(pp->wav_w * tk); }}
+            sm = sin(pp->wav_w * tm); cm = cos(pp->wav_w * tm);
+            s1 = sin(pp->wav_w * (tk + h)); c1w = cos(pp->wav_w * (tk + h));
+        }}
+        rhs(pp, tk, s0, c0, th, om, tq, cmd, &a1, &b1, &c1);
+        rhs(pp, tm, sm, cm, th + h2 * a1, om + h2 * b1, tq + h2 * c1, cmd, &a2, &b2, &c2);
+        rhs(pp, tm, sm, cm, th + h2 * a2, om + h2 * b2, tq + h2 * c2, cmd, &a3, &b3, &c3);
+        rhs(pp, tk + h, s1, c1w, th + h * a3, om + h * b3, tq + h * c3, cmd, &a4, &b4, &c4);
         th += h6 * (a1 + 2.0 * (a2 + a3) + a4);
         om += h6 * (b1 + 2.0 * (b2 + b3) + b4);
         tq += h6 * (c1 + 2.0 * (c2 + c3) + c4);

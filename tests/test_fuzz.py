@@ -133,6 +133,7 @@ int32_t w_abs_sat32(int32_t x);
 int32_t w_sgn_i32(int32_t x);
 int32_t w_rsr32(int32_t x, unsigned s);
 int32_t w_abs32(int32_t x);
+int32_t w_rsr32_small(int32_t x, unsigned s);
 int64_t w_mul64(int32_t a, int32_t b);
 int64_t w_mul64_halves(int32_t a, int32_t b);
 int32_t w_add_sat32(int32_t a, int32_t b);
@@ -153,6 +154,7 @@ int32_t w_abs_sat32(int32_t x) { return asmcgen_abs_sat32(x); }
 int32_t w_sgn_i32(int32_t x) { return asmcgen_sgn_i32(x); }
 int32_t w_rsr32(int32_t x, unsigned s) { return asmcgen_rsr32(x, s); }
 int32_t w_abs32(int32_t x) { return asmcgen_abs32(x); }
+int32_t w_rsr32_small(int32_t x, unsigned s) { return asmcgen_rsr32_small(x, s); }
 int64_t w_mul64(int32_t a, int32_t b) { return asmcgen_mul64(a, b); }
 int32_t w_add_sat32(int32_t a, int32_t b) { return asmcgen_add_sat32(a, b); }
 int64_t w_mulsgn64(int32_t x, int32_t sg) { return asmcgen_mulsgn64(x, sg); }
@@ -173,6 +175,7 @@ int32_t w_mulsgn32(int32_t x, int32_t sg) { return asmcgen_mulsgn32(x, sg); }
 #define asmcgen_max_i32 h_max_i32
 #define asmcgen_abs_sat32 h_abs_sat32
 #define asmcgen_abs32 h_abs32
+#define asmcgen_rsr32_small h_rsr32_small
 #define asmcgen_sgn_i32 h_sgn_i32
 #define asmcgen_add_sat32 h_add_sat32
 #define asmcgen_asr32 h_asr32
@@ -256,6 +259,8 @@ EDGES32 = (INT32_MIN, INT32_MIN + 1, -65536, -65535, -1, 0, 1, 65535, 65536, INT
 @example(x=-3, s=1)
 def test_rsr32_is_the_same_rounding(helpers, x, s):
     assert helpers.w_rsr32(x, s) == rshift_round(x, s)
+    if x + 2 ** (s - 1) <= INT32_MAX:  # the only place the generator emits the short form
+        assert helpers.w_rsr32_small(x, s) == rshift_round(x, s)
 
 
 @HYP

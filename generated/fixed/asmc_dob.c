@@ -12,7 +12,7 @@
 #include "asmc_dob.h"
 
 const asmc_dob_params_t asmc_dob_params_default = {
-    .c1 = 3276800, /* 1600 in Q20.11 */
+    .c1 = 104857600, /* 1600 in Q15.16 */
     .c2 = 1342177280, /* 80 in Q7.24 */
     .c3 = 1612403688, /* 48.0533745 in Q6.25 */
     .c4 = 322480738, /* 2.40266873 in Q4.27 */
@@ -21,7 +21,7 @@ const asmc_dob_params_t asmc_dob_params_default = {
     .jump_max = 53687091, /* 0.2 in Q3.28 */
     .stuck_angle = 1342177, /* 0.005 in Q3.28 */
     .torque_limit = 8388608, /* 8 in Q11.20 */
-    .neg_c5 = -1612403688, /* -3.00333591 in Q2.29 */
+    .neg_c5 = -806201844, /* -3.00333591 in Q3.28 */
     .c7 = 17074802, /* 4.85295074e-07 in */
     .c8 = 1099190408, /* 0.000999707852 in */
     .c9 = 268210, /* 7.6229972e-09 in */
@@ -34,11 +34,11 @@ const asmc_dob_params_t asmc_dob_params_default = {
     .Ts = 1099511628, /* 0.001 in */
     .c19 = 1636178018, /* 0.0952380952 in */
     .c20 = 141798082, /* 0.26411951 in Q2.29 */
-    .adapt_eta = 10737418, /* 0.01 in Q1.30 */
-    .gain_max = 1073741824, /* 1 in Q1.30 */
+    .adapt_eta = 5368709, /* 0.01 in Q2.29 */
+    .gain_max = 536870912, /* 1 in Q2.29 */
     .c5 = 1612403688, /* 3.00333591 in Q2.29 */
-    .lead_over_2pi = 21874089, /* 0.00127323954 in */
-    .gain_init = 53687091, /* 0.05 in Q1.30 */
+    .lead_over_2pi = 10937044, /* 0.00127323954 in */
+    .gain_init = 26843546, /* 0.05 in Q2.29 */
 };
 
 void asmc_dob_init(asmc_dob_state_t *st, const asmc_dob_params_t *p)
@@ -66,11 +66,11 @@ void asmc_dob_reset(asmc_dob_state_t *st, const asmc_dob_input_t *in)
     const int32_t in_theta = asmcgen_clamp_i32(in->theta, -268435456, 1610612736);
     const int32_t in_omega = asmcgen_clamp_i32(in->omega, -1677721600, 1677721600);
     const int32_t in_force = asmcgen_clamp_i32(in->force, -209715200, 2097152000);
-    const int32_t r4 = asmcgen_rsr32(in_theta, 1);
+    const int32_t r4 = asmcgen_rsr32_small(in_theta, 1);
     const int32_t r6 = 0;
-    const int32_t r7 = asmcgen_rsr32(in_force, 1);
+    const int32_t r7 = asmcgen_rsr32_small(in_force, 1);
     const int32_t r8 = 0;
-    const int32_t r15 = (int32_t)asmcgen_rsr64((asmcgen_lsl64(asmcgen_mul64(p->c5, in_omega), 1) + asmcgen_mul64(p->lead_over_2pi, in_force)), 32); /* in range by construction */
+    const int32_t r15 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c5, in_omega) + asmcgen_mul64(p->lead_over_2pi, in_force)), 32); /* in range by construction */
     st->pf_pos = r4;
     st->pf_vel = in_omega;
     st->pf_acc = r6;
@@ -100,121 +100,106 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
     }
     /* Inputs outside their declared ranges are clamped and flagged. */
     int32_t in_theta = in->theta;
-    if (in_theta < -268435456) {
-        in_theta = -268435456;
-        status = ASMCGEN_STATUS_INPUT_RANGE;
-    } else if (in_theta > 1610612736) {
-        in_theta = 1610612736;
+    if ((uint32_t)in_theta - (uint32_t)-268435456 > 1879048192u) { /* outside [-268435456, 1610612736] */
+        in_theta = (in_theta < -268435456) ? -268435456 : 1610612736;
         status = ASMCGEN_STATUS_INPUT_RANGE;
     }
     int32_t in_omega = in->omega;
-    if (in_omega < -1677721600) {
-        in_omega = -1677721600;
-        status = ASMCGEN_STATUS_INPUT_RANGE;
-    } else if (in_omega > 1677721600) {
-        in_omega = 1677721600;
+    if ((uint32_t)in_omega - (uint32_t)-1677721600 > 3355443200u) { /* outside [-1677721600, 1677721600] */
+        in_omega = (in_omega < -1677721600) ? -1677721600 : 1677721600;
         status = ASMCGEN_STATUS_INPUT_RANGE;
     }
     int32_t in_force_ref = in->force_ref;
-    if (in_force_ref < 0) {
-        in_force_ref = 0;
-        status = ASMCGEN_STATUS_INPUT_RANGE;
-    } else if (in_force_ref > 1468006400) {
-        in_force_ref = 1468006400;
+    if ((uint32_t)in_force_ref - (uint32_t)0 > 1468006400u) { /* outside [0, 1468006400] */
+        in_force_ref = (in_force_ref < 0) ? 0 : 1468006400;
         status = ASMCGEN_STATUS_INPUT_RANGE;
     }
     int32_t in_force = in->force;
-    if (in_force < -209715200) {
-        in_force = -209715200;
-        status = ASMCGEN_STATUS_INPUT_RANGE;
-    } else if (in_force > 2097152000) {
-        in_force = 2097152000;
+    if ((uint32_t)in_force - (uint32_t)-209715200 > 2306867200u) { /* outside [-209715200, 2097152000] */
+        in_force = (in_force < -209715200) ? -209715200 : 2097152000;
         status = ASMCGEN_STATUS_INPUT_RANGE;
     }
     /* Outputs from the present state and inputs, then the next state. */
-    const int32_t t15 = asmcgen_rsr32(in_theta, 1);
-    const int32_t t16 = - t15;
-    const int32_t t17 = asmcgen_rsr32(st->pf_pos, 1);
-    const int32_t t18 = asmcgen_rsr32(in_theta, 2);
-    const int32_t t19 = - t18;
-    const int32_t t20 = t17 + t19;
-    const int32_t t28 = asmcgen_rsr32(st->pf_vel, 6);
-    const int32_t t29 = asmcgen_rsr32(in_omega, 6);
-    const int32_t t30 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t28, 32) - asmcgen_lsl64((int64_t)t29, 32) + asmcgen_mul64(p->c1, st->ie) + asmcgen_mul64(p->c2, t20)), 32); /* in range by construction */
-    const int32_t t34 = asmcgen_sgn_i32(t30);
-    const int32_t t41 = asmcgen_rsr32(st->z, 3);
-    const int32_t t42 = asmcgen_rsr32(st->k, 10);
-    const int32_t t43 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t41, 32) + asmcgen_mul64(p->c3, t20) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_lsl64(asmcgen_mulsgn64(t42, t34), 32) + asmcgen_mul64(p->neg_c0, in_omega)), 32); /* in range by construction */
-    const int32_t t44 = asmcgen_abs32(t30);
-    const int32_t t45 = asmcgen_rsr32(st->th_prev, 1);
-    const int32_t t46 = t45 + t16;
-    const int32_t t47 = asmcgen_abs32(t46);
-    const bool t50 = t47 > p->jump_max;
-    const bool t51 = st->f_prev == asmcgen_rsr32(in_force, 1);
-    const int32_t t52 = asmcgen_rsr32(st->anchor, 1);
-    const int32_t t53 = t52 + t16;
-    const int32_t t54 = asmcgen_abs32(t53);
-    const bool t57 = t54 > p->stuck_angle;
-    const bool t58 = t51 && t57;
-    const bool t59 = !t50;
-    const int32_t t60 = asmcgen_abs32(t43);
-    const bool t63 = t60 > p->torque_limit;
-    const bool t64 = t59 && t63;
-    const bool t65 = t50 || t64;
-    const int32_t t67 = -8388608;
-    const int32_t t68 = asmcgen_max_i32(t67, t43);
-    const int32_t t69 = asmcgen_min_i32(p->torque_limit, t68);
-    const int32_t t71 = 0;
-    const int32_t t72 = t50 ? t71 : t69;
+    const int32_t t15 = asmcgen_rsr32_small(in_theta, 1);
+    const int32_t t16 = asmcgen_rsr32(st->pf_pos, 1);
+    const int32_t t17 = asmcgen_rsr32_small(in_theta, 2);
+    const int32_t t18 = t16 - t17;
+    const int32_t t27 = asmcgen_rsr32(st->pf_vel, 6);
+    const int32_t t28 = asmcgen_rsr32_small(in_omega, 6);
+    const int32_t t29 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t27, 32) - asmcgen_lsl64((int64_t)t28, 32) + asmcgen_mul64(p->c1, st->ie) + asmcgen_mul64(p->c2, t18)), 32); /* in range by construction */
+    const int32_t t33 = asmcgen_sgn_i32(t29);
+    const int32_t t40 = asmcgen_rsr32(st->z, 2);
+    const int32_t t41 = asmcgen_rsr32(st->k, 9);
+    const int32_t t42 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t40, 32) + asmcgen_mul64(p->c3, t18) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_lsl64(asmcgen_mulsgn64(t41, t33), 32) + asmcgen_mul64(p->neg_c0, in_omega)), 32); /* in range by construction */
+    const int32_t t43 = asmcgen_abs32(t29);
+    const int32_t t44 = asmcgen_rsr32(st->th_prev, 1);
+    const int32_t t45 = t44 - t15;
+    const int32_t t46 = asmcgen_abs32(t45);
+    const bool t49 = t46 > p->jump_max;
+    const bool t50 = st->f_prev == asmcgen_rsr32_small(in_force, 1);
+    const int32_t t51 = asmcgen_rsr32(st->anchor, 1);
+    const int32_t t52 = t51 - t15;
+    const int32_t t53 = asmcgen_abs32(t52);
+    const bool t56 = t53 > p->stuck_angle;
+    const bool t57 = t50 && t56;
+    const bool t58 = !t49;
+    const int32_t t59 = asmcgen_abs32(t42);
+    const bool t62 = t59 > p->torque_limit;
+    const bool t63 = t58 && t62;
+    const bool t64 = t49 || t63;
+    const int32_t t66 = -8388608;
+    const int32_t t67 = asmcgen_max_i32(t66, t42);
+    const int32_t t68 = asmcgen_min_i32(p->torque_limit, t67);
+    const int32_t t70 = 0;
+    const int32_t t71 = t49 ? t70 : t68;
     const int32_t t76 = asmcgen_rsr32(st->z, 1);
     const int32_t t77 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t76, 32) + asmcgen_mul64(p->neg_c5, in_omega)), 32); /* in range by construction */
     const int32_t t94 = -266794;
     const int32_t t96 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t94, st->pf_pos) + asmcgen_mul64(p->c7, st->pf_acc) + asmcgen_mul64(p->c8, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c9, in_force_ref), 1)), 32); /* in range by construction */
-    const int32_t t97 = asmcgen_rsr32(t96, 5);
+    const int32_t t97 = asmcgen_rsr32_small(t96, 5);
     const int32_t t98 = asmcgen_add_sat32(st->pf_pos, t97);
-    const int32_t t99 = t50 ? st->pf_pos : t98;
+    const int32_t t99 = t49 ? st->pf_pos : t98;
     const int32_t t119 = -40152465;
     const int32_t t122 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t119, st->pf_vel) + asmcgen_mul64(p->c11, st->pf_acc) + asmcgen_mul64(p->c13, in_force_ref) + asmcgen_mul64(p->neg_c12, st->pf_pos)), 32); /* in range by construction */
-    const int32_t t123 = asmcgen_rsr32(t122, 4);
+    const int32_t t123 = asmcgen_rsr32_small(t122, 4);
     const int32_t t124 = asmcgen_add_sat32(st->pf_vel, t123);
-    const int32_t t125 = t50 ? st->pf_vel : t124;
+    const int32_t t125 = t49 ? st->pf_vel : t124;
     const int32_t t146 = -1010514823;
     const int32_t t150 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t146, st->pf_acc) + asmcgen_mul64(p->c17, in_force_ref) + asmcgen_mul64(p->neg_c15, st->pf_vel) + asmcgen_mul64(p->neg_c16, st->pf_pos)), 32); /* in range by construction */
-    const int32_t t151 = asmcgen_rsr32(t150, 2);
+    const int32_t t151 = asmcgen_rsr32_small(t150, 2);
     const int32_t t152 = asmcgen_add_sat32(st->pf_acc, t151);
-    const int32_t t153 = t50 ? st->pf_acc : t152;
-    const int32_t t154 = t50 ? st->th_prev : in_theta;
-    const int32_t t155 = asmcgen_rsr32(in_force, 1);
-    const int32_t t156 = t51 ? st->anchor : in_theta;
-    const int32_t t162 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->Ts, t20)), 32); /* in range by construction */
-    const int32_t t163 = asmcgen_sat32(((int64_t)st->ie + asmcgen_lsl64((int64_t)t162, 5)));
-    const int32_t t164 = t65 ? st->ie : t163;
-    const int32_t t177 = -204522252;
-    const int32_t t178 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t177, st->z) + asmcgen_mul64(p->c19, t72) + asmcgen_mul64(p->c20, in_omega)), 32); /* in range by construction */
-    const int32_t t179 = asmcgen_sat32(((int64_t)st->z + asmcgen_lsl64((int64_t)t178, 1)));
-    const int32_t t180 = t50 ? st->z : t179;
-    const bool t186 = st->k > p->adapt_eta;
-    const int32_t t190 = 104858;
-    const int32_t t191 = t44 * 4 - t190;
-    const int32_t t192 = asmcgen_sgn_i32(t191);
-    const int32_t t194 = 1099511628;
-    const int32_t t195 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t194, t44)), 32); /* in range by construction */
-    const int32_t t196 = asmcgen_mulsgn32(t195, t192) * 16;
-    const int32_t t197 = 10737;
-    const int32_t t198 = t186 ? t196 : t197;
-    const int32_t t202 = t198;
-    const int32_t t203 = asmcgen_add_sat32(st->k, t202);
-    const int32_t t204 = asmcgen_max_i32(p->adapt_eta, t203);
-    const int32_t t205 = asmcgen_min_i32(p->gain_max, t204);
-    const int32_t t206 = t65 ? st->k : t205;
+    const int32_t t153 = t49 ? st->pf_acc : t152;
+    const int32_t t154 = t49 ? st->th_prev : in_theta;
+    const int32_t t155 = asmcgen_rsr32_small(in_force, 1);
+    const int32_t t156 = t50 ? st->anchor : in_theta;
+    const int32_t t162 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->Ts, t18)), 32); /* in range by construction */
+    const int32_t t163 = asmcgen_add_sat32(st->ie, t162);
+    const int32_t t164 = t64 ? st->ie : t163;
+    const int32_t t179 = -409044504;
+    const int32_t t180 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t179, st->z) + asmcgen_mul64(p->c19, t71) + asmcgen_mul64(p->c20, in_omega)), 32); /* in range by construction */
+    const int32_t t181 = asmcgen_add_sat32(st->z, t180);
+    const int32_t t182 = t49 ? st->z : t181;
+    const bool t188 = st->k > p->adapt_eta;
+    const int32_t t193 = 52429;
+    const int32_t t194 = t43 * 2 - t193;
+    const int32_t t195 = asmcgen_sgn_i32(t194);
+    const int32_t t197 = 1099511628;
+    const int32_t t198 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t197, t43)), 32); /* in range by construction */
+    const int32_t t199 = asmcgen_mulsgn32(t198, t195) * 8;
+    const int32_t t200 = 5369;
+    const int32_t t201 = t188 ? t199 : t200;
+    const int32_t t206 = asmcgen_add_sat32(st->k, t201);
+    const int32_t t207 = asmcgen_max_i32(p->adapt_eta, t206);
+    const int32_t t208 = asmcgen_min_i32(p->gain_max, t207);
+    const int32_t t209 = t64 ? st->k : t208;
     /* Outputs first: they may read the present state. */
-    out->torque = t72;
+    out->torque = t71;
     out->theta_d = st->pf_pos;
-    out->error = t20;
-    out->s = t30;
+    out->error = t18;
+    out->s = t29;
     out->k = st->k;
     out->td_hat = t77;
-    out->status = status | (t50 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t58 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t64 ? ASMCGEN_STATUS_SATURATED : 0u);
+    out->status = status | (t49 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t57 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t63 ? ASMCGEN_STATUS_SATURATED : 0u);
     st->pf_pos = t99;
     st->pf_vel = t125;
     st->pf_acc = t153;
@@ -222,6 +207,6 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
     st->f_prev = t155;
     st->anchor = t156;
     st->ie = t164;
-    st->z = t180;
-    st->k = t206;
+    st->z = t182;
+    st->k = t209;
 }

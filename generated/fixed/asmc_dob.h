@@ -46,12 +46,12 @@ extern "C" {
 #define ASMC_DOB_S_FRAC_BITS 19
 #define ASMC_DOB_S_TO_RAW(x) ((int32_t)((x) * 524288 + (((x) >= 0) ? 0.5 : -0.5)))
 #define ASMC_DOB_S_FROM_RAW(r) ((double)(r) / 524288)
-#define ASMC_DOB_K_FRAC_BITS 30
-#define ASMC_DOB_K_TO_RAW(x) ((int32_t)((x) * 1073741824 + (((x) >= 0) ? 0.5 : -0.5)))
-#define ASMC_DOB_K_FROM_RAW(r) ((double)(r) / 1073741824)
-#define ASMC_DOB_TD_HAT_FRAC_BITS 22
-#define ASMC_DOB_TD_HAT_TO_RAW(x) ((int32_t)((x) * 4194304 + (((x) >= 0) ? 0.5 : -0.5)))
-#define ASMC_DOB_TD_HAT_FROM_RAW(r) ((double)(r) / 4194304)
+#define ASMC_DOB_K_FRAC_BITS 29
+#define ASMC_DOB_K_TO_RAW(x) ((int32_t)((x) * 536870912 + (((x) >= 0) ? 0.5 : -0.5)))
+#define ASMC_DOB_K_FROM_RAW(r) ((double)(r) / 536870912)
+#define ASMC_DOB_TD_HAT_FRAC_BITS 21
+#define ASMC_DOB_TD_HAT_TO_RAW(x) ((int32_t)((x) * 2097152 + (((x) >= 0) ? 0.5 : -0.5)))
+#define ASMC_DOB_TD_HAT_FROM_RAW(r) ((double)(r) / 2097152)
 
 /** Inputs of one step. Declared ranges: outside them an input is clamped and
  *  ASMCGEN_STATUS_INPUT_RANGE is set. */
@@ -68,8 +68,8 @@ typedef struct {
     int32_t theta_d; /**< [rad, Q3.28] angle reference */
     int32_t error; /**< [rad, Q4.27] angle tracking error theta_d - theta */
     int32_t s; /**< [rad/s, Q12.19] sliding variable */
-    int32_t k; /**< [N*m, Q1.30] switching gain used this step */
-    int32_t td_hat; /**< [N*m, Q9.22] disturbance estimate */
+    int32_t k; /**< [N*m, Q2.29] switching gain used this step */
+    int32_t td_hat; /**< [N*m, Q10.21] disturbance estimate */
     uint32_t status; /**< [1] ASMCGEN_STATUS_* bits */
 } asmc_dob_output_t;
 
@@ -77,7 +77,7 @@ typedef struct {
  *  A parameter used in several formats has one field per format (name_q<frac>); neg_<name>
  *  holds -name for a subtracted term, so that every product is a multiply-accumulate. */
 typedef struct {
-    int32_t c1; /**< [Q20.11] c1 = 1600, quantisation error 0 */
+    int32_t c1; /**< [Q15.16] c1 = 1600, quantisation error 0 */
     int32_t c2; /**< [Q7.24] c2 = 80, quantisation error 0 */
     int32_t c3; /**< [Q6.25] c3 = 48.0533745, quantisation error 1.2e-08 */
     int32_t c4; /**< [Q4.27] c4 = 2.40266873, quantisation error 3.6e-09 */
@@ -86,7 +86,7 @@ typedef struct {
     int32_t jump_max; /**< [Q3.28] jump_max = 0.2, quantisation error 7.5e-10 */
     int32_t stuck_angle; /**< [Q3.28] stuck_angle = 0.005, quantisation error 1e-09 */
     int32_t torque_limit; /**< [Q11.20] torque_limit = 8, quantisation error 0 */
-    int32_t neg_c5; /**< [Q2.29] -c5 = -3.00333591, quantisation error 7.5e-10 */
+    int32_t neg_c5; /**< [Q3.28] -c5 = -3.00333591, quantisation error 7.5e-10 */
     int32_t c7; /**< [Q-14.45] c7 = 4.85295074e-07, quantisation error 1.3e-14 */
     int32_t c8; /**< [Q-9.40] c8 = 0.000999707852, quantisation error 5e-14 */
     int32_t c9; /**< [Q-14.45] c9 = 7.6229972e-09, quantisation error 1.1e-14 */
@@ -99,11 +99,11 @@ typedef struct {
     int32_t Ts; /**< [Q-9.40] Ts = 0.001, quantisation error 2e-13 */
     int32_t c19; /**< [Q-3.34] c19 = 0.0952380952, quantisation error 2.8e-11 */
     int32_t c20; /**< [Q2.29] c20 = 0.26411951, quantisation error 4.9e-11 */
-    int32_t adapt_eta; /**< [Q1.30] adapt_eta = 0.01, quantisation error 2.2e-10 */
-    int32_t gain_max; /**< [Q1.30] gain_max = 1, quantisation error 0 */
+    int32_t adapt_eta; /**< [Q2.29] adapt_eta = 0.01, quantisation error 2.2e-10 */
+    int32_t gain_max; /**< [Q2.29] gain_max = 1, quantisation error 0 */
     int32_t c5; /**< [Q2.29] c5 = 3.00333591, quantisation error 7.5e-10 */
-    int32_t lead_over_2pi; /**< [Q-3.34] lead_over_2pi = 0.00127323954, quantisation error 1.1e-11 */
-    int32_t gain_init; /**< [Q1.30] gain_init = 0.05, quantisation error 1.9e-10 */
+    int32_t lead_over_2pi; /**< [Q-2.33] lead_over_2pi = 0.00127323954, quantisation error 4.8e-11 */
+    int32_t gain_init; /**< [Q2.29] gain_init = 0.05, quantisation error 7.5e-10 */
 } asmc_dob_params_t;
 
 /** State: RAM, one per axis. */
@@ -115,9 +115,9 @@ typedef struct {
     int32_t th_prev; /**< [rad, Q2.29] last accepted encoder angle */
     int32_t f_prev; /**< [N, Q11.20] previous load-cell reading */
     int32_t anchor; /**< [rad, Q2.29] angle at the last change of the load-cell reading */
-    int32_t ie; /**< [rad*s, Q-9.40] integral of the angle error */
-    int32_t z; /**< [N*m, Q8.23] observer auxiliary variable */
-    int32_t k; /**< [N*m, Q1.30] adaptive switching gain */
+    int32_t ie; /**< [rad*s, Q-4.35] integral of the angle error */
+    int32_t z; /**< [N*m, Q9.22] observer auxiliary variable */
+    int32_t k; /**< [N*m, Q2.29] adaptive switching gain */
     bool ready; /**< [1] true after a reset */
 } asmc_dob_state_t;
 

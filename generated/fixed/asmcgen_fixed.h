@@ -73,6 +73,14 @@ static inline int32_t asmcgen_rsr32(int32_t x, unsigned s)
     return asmcgen_asr32(x, s) + (asmcgen_asr32(x, s - 1u) & 1);
 }
 
+/** The same rounding for an x whose range leaves room for the half: x + 2^(s-1) <= INT32_MAX
+ *  (the generator emits it only where its range analysis shows that), 1 <= s <= 31.
+ *  Scaling and overflow: none under that condition; two instructions instead of three. */
+static inline int32_t asmcgen_rsr32_small(int32_t x, unsigned s)
+{
+    return asmcgen_asr32(x + (int32_t)(1u << (s - 1u)), s);
+}
+
 /** Exact product of two int32 values as int64.
  *  Scaling and overflow: none; |a * b| <= 2^62. The fractional bits add up (the generator
  *  chooses coefficient formats so that most products land on their accumulator unshifted).

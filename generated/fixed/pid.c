@@ -27,7 +27,7 @@ const pid_params_t pid_params_default = {
     .neg_c10 = -521081618, /* -7.76472118 in Q5.26 */
     .neg_c9 = -627382268, /* -1.16859054 in Q2.29 */
     .c12 = 2063839160, /* 1.9221 in Q1.30 */
-    .lead_over_2pi = 174992711, /* 0.00127323954 in */
+    .lead_over_2pi = 87496355, /* 0.00127323954 in */
 };
 
 void pid_init(pid_state_t *st, const pid_params_t *p)
@@ -53,9 +53,9 @@ void pid_reset(pid_state_t *st, const pid_input_t *in)
     const int32_t in_theta = asmcgen_clamp_i32(in->theta, -268435456, 1610612736);
     const int32_t in_omega = asmcgen_clamp_i32(in->omega, -1677721600, 1677721600);
     const int32_t in_force = asmcgen_clamp_i32(in->force, -209715200, 2097152000);
-    const int32_t r4 = asmcgen_rsr32(in_theta, 1);
+    const int32_t r4 = asmcgen_rsr32_small(in_theta, 1);
     const int32_t r6 = 0;
-    const int32_t r7 = asmcgen_rsr32(in_force, 1);
+    const int32_t r7 = asmcgen_rsr32_small(in_force, 1);
     const int32_t r12 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->lead_over_2pi, in_force)), 32); /* in range by construction */
     st->pf_pos = r4;
     st->pf_vel = in_omega;
@@ -81,100 +81,86 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     }
     /* Inputs outside their declared ranges are clamped and flagged. */
     int32_t in_theta = in->theta;
-    if (in_theta < -268435456) {
-        in_theta = -268435456;
-        status = ASMCGEN_STATUS_INPUT_RANGE;
-    } else if (in_theta > 1610612736) {
-        in_theta = 1610612736;
+    if ((uint32_t)in_theta - (uint32_t)-268435456 > 1879048192u) { /* outside [-268435456, 1610612736] */
+        in_theta = (in_theta < -268435456) ? -268435456 : 1610612736;
         status = ASMCGEN_STATUS_INPUT_RANGE;
     }
     int32_t in_omega = in->omega;
-    if (in_omega < -1677721600) {
-        in_omega = -1677721600;
-        status = ASMCGEN_STATUS_INPUT_RANGE;
-    } else if (in_omega > 1677721600) {
-        in_omega = 1677721600;
+    if ((uint32_t)in_omega - (uint32_t)-1677721600 > 3355443200u) { /* outside [-1677721600, 1677721600] */
+        in_omega = (in_omega < -1677721600) ? -1677721600 : 1677721600;
         status = ASMCGEN_STATUS_INPUT_RANGE;
     }
     int32_t in_force_ref = in->force_ref;
-    if (in_force_ref < 0) {
-        in_force_ref = 0;
-        status = ASMCGEN_STATUS_INPUT_RANGE;
-    } else if (in_force_ref > 1468006400) {
-        in_force_ref = 1468006400;
+    if ((uint32_t)in_force_ref - (uint32_t)0 > 1468006400u) { /* outside [0, 1468006400] */
+        in_force_ref = (in_force_ref < 0) ? 0 : 1468006400;
         status = ASMCGEN_STATUS_INPUT_RANGE;
     }
     int32_t in_force = in->force;
-    if (in_force < -209715200) {
-        in_force = -209715200;
-        status = ASMCGEN_STATUS_INPUT_RANGE;
-    } else if (in_force > 2097152000) {
-        in_force = 2097152000;
+    if ((uint32_t)in_force - (uint32_t)-209715200 > 2306867200u) { /* outside [-209715200, 2097152000] */
+        in_force = (in_force < -209715200) ? -209715200 : 2097152000;
         status = ASMCGEN_STATUS_INPUT_RANGE;
     }
     /* Outputs from the present state and inputs, then the next state. */
-    const int32_t t13 = asmcgen_rsr32(in_theta, 1);
-    const int32_t t14 = - t13;
-    const int32_t t15 = asmcgen_rsr32(st->pf_pos, 1);
-    const int32_t t16 = asmcgen_rsr32(in_theta, 2);
-    const int32_t t17 = - t16;
-    const int32_t t18 = t15 + t17;
-    const int32_t t20 = asmcgen_rsr32(st->pf_vel, 1);
-    const int32_t t21 = asmcgen_rsr32(in_omega, 1);
-    const int32_t t22 = t20 - t21;
-    const int32_t t28 = asmcgen_rsr32(st->xi, 8);
-    const int32_t t29 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t28, 32) + asmcgen_mul64(p->kd, t22) + asmcgen_mul64(p->kp, t18)), 32); /* in range by construction */
-    const int32_t t30 = asmcgen_rsr32(st->th_prev, 1);
-    const int32_t t31 = t30 + t14;
-    const int32_t t32 = asmcgen_abs32(t31);
-    const bool t35 = t32 > p->jump_max;
-    const bool t36 = st->f_prev == asmcgen_rsr32(in_force, 1);
-    const int32_t t37 = asmcgen_rsr32(st->anchor, 1);
-    const int32_t t38 = t37 + t14;
-    const int32_t t39 = asmcgen_abs32(t38);
-    const bool t42 = t39 > p->stuck_angle;
-    const bool t43 = t36 && t42;
-    const bool t44 = !t35;
-    const int32_t t45 = asmcgen_abs32(t29);
-    const bool t48 = t45 > p->torque_limit;
-    const bool t49 = t44 && t48;
-    const int32_t t51 = -2097152;
-    const int32_t t52 = asmcgen_max_i32(t51, t29);
-    const int32_t t53 = asmcgen_min_i32(p->torque_limit, t52);
-    const int32_t t55 = 0;
-    const int32_t t56 = t35 ? t55 : t53;
-    const int32_t t73 = -266794;
-    const int32_t t75 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t73, st->pf_pos) + asmcgen_mul64(p->c1, st->pf_acc) + asmcgen_mul64(p->c2, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c3, in_force_ref), 1)), 32); /* in range by construction */
-    const int32_t t76 = asmcgen_rsr32(t75, 5);
-    const int32_t t77 = asmcgen_add_sat32(st->pf_pos, t76);
-    const int32_t t78 = t35 ? st->pf_pos : t77;
-    const int32_t t98 = -40152465;
-    const int32_t t101 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t98, st->pf_vel) + asmcgen_mul64(p->c5, st->pf_acc) + asmcgen_mul64(p->c7, in_force_ref) + asmcgen_mul64(p->neg_c6, st->pf_pos)), 32); /* in range by construction */
-    const int32_t t102 = asmcgen_rsr32(t101, 4);
-    const int32_t t103 = asmcgen_add_sat32(st->pf_vel, t102);
-    const int32_t t104 = t35 ? st->pf_vel : t103;
-    const int32_t t126 = -1010514823;
-    const int32_t t129 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c11, in_force_ref) + asmcgen_mul64(t126, st->pf_acc) + asmcgen_mul64(p->neg_c10, st->pf_pos) + asmcgen_mul64(p->neg_c9, st->pf_vel)), 32); /* in range by construction */
-    const int32_t t130 = asmcgen_rsr32(t129, 2);
-    const int32_t t131 = asmcgen_add_sat32(st->pf_acc, t130);
-    const int32_t t132 = t35 ? st->pf_acc : t131;
-    const int32_t t133 = t35 ? st->th_prev : in_theta;
-    const int32_t t134 = asmcgen_rsr32(in_force, 1);
-    const int32_t t135 = t36 ? st->anchor : in_theta;
-    const int32_t t140 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c12, t18)), 32); /* in range by construction */
-    const int32_t t141 = asmcgen_sat32(((int64_t)st->xi + asmcgen_lsl64((int64_t)t140, 1)));
-    const bool t142 = t35 || t49;
-    const int32_t t143 = t142 ? st->xi : t141;
+    const int32_t t13 = asmcgen_rsr32_small(in_theta, 1);
+    const int32_t t14 = asmcgen_rsr32(st->pf_pos, 1);
+    const int32_t t15 = asmcgen_rsr32_small(in_theta, 2);
+    const int32_t t16 = t14 - t15;
+    const int32_t t18 = asmcgen_rsr32(st->pf_vel, 1);
+    const int32_t t19 = asmcgen_rsr32_small(in_omega, 1);
+    const int32_t t20 = t18 - t19;
+    const int32_t t26 = asmcgen_rsr32(st->xi, 7);
+    const int32_t t27 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t26, 32) + asmcgen_mul64(p->kd, t20) + asmcgen_mul64(p->kp, t16)), 32); /* in range by construction */
+    const int32_t t28 = asmcgen_rsr32(st->th_prev, 1);
+    const int32_t t29 = t28 - t13;
+    const int32_t t30 = asmcgen_abs32(t29);
+    const bool t33 = t30 > p->jump_max;
+    const bool t34 = st->f_prev == asmcgen_rsr32_small(in_force, 1);
+    const int32_t t35 = asmcgen_rsr32(st->anchor, 1);
+    const int32_t t36 = t35 - t13;
+    const int32_t t37 = asmcgen_abs32(t36);
+    const bool t40 = t37 > p->stuck_angle;
+    const bool t41 = t34 && t40;
+    const bool t42 = !t33;
+    const int32_t t43 = asmcgen_abs32(t27);
+    const bool t46 = t43 > p->torque_limit;
+    const bool t47 = t42 && t46;
+    const int32_t t49 = -2097152;
+    const int32_t t50 = asmcgen_max_i32(t49, t27);
+    const int32_t t51 = asmcgen_min_i32(p->torque_limit, t50);
+    const int32_t t53 = 0;
+    const int32_t t54 = t33 ? t53 : t51;
+    const int32_t t71 = -266794;
+    const int32_t t73 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t71, st->pf_pos) + asmcgen_mul64(p->c1, st->pf_acc) + asmcgen_mul64(p->c2, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c3, in_force_ref), 1)), 32); /* in range by construction */
+    const int32_t t74 = asmcgen_rsr32_small(t73, 5);
+    const int32_t t75 = asmcgen_add_sat32(st->pf_pos, t74);
+    const int32_t t76 = t33 ? st->pf_pos : t75;
+    const int32_t t96 = -40152465;
+    const int32_t t99 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t96, st->pf_vel) + asmcgen_mul64(p->c5, st->pf_acc) + asmcgen_mul64(p->c7, in_force_ref) + asmcgen_mul64(p->neg_c6, st->pf_pos)), 32); /* in range by construction */
+    const int32_t t100 = asmcgen_rsr32_small(t99, 4);
+    const int32_t t101 = asmcgen_add_sat32(st->pf_vel, t100);
+    const int32_t t102 = t33 ? st->pf_vel : t101;
+    const int32_t t124 = -1010514823;
+    const int32_t t127 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c11, in_force_ref) + asmcgen_mul64(t124, st->pf_acc) + asmcgen_mul64(p->neg_c10, st->pf_pos) + asmcgen_mul64(p->neg_c9, st->pf_vel)), 32); /* in range by construction */
+    const int32_t t128 = asmcgen_rsr32_small(t127, 2);
+    const int32_t t129 = asmcgen_add_sat32(st->pf_acc, t128);
+    const int32_t t130 = t33 ? st->pf_acc : t129;
+    const int32_t t131 = t33 ? st->th_prev : in_theta;
+    const int32_t t132 = asmcgen_rsr32_small(in_force, 1);
+    const int32_t t133 = t34 ? st->anchor : in_theta;
+    const int32_t t139 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c12, t16)), 32); /* in range by construction */
+    const int32_t t140 = asmcgen_add_sat32(st->xi, t139);
+    const bool t141 = t33 || t47;
+    const int32_t t142 = t141 ? st->xi : t140;
     /* Outputs first: they may read the present state. */
-    out->torque = t56;
+    out->torque = t54;
     out->theta_d = st->pf_pos;
-    out->error = t18;
-    out->status = status | (t35 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t43 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t49 ? ASMCGEN_STATUS_SATURATED : 0u);
-    st->pf_pos = t78;
-    st->pf_vel = t104;
-    st->pf_acc = t132;
-    st->th_prev = t133;
-    st->f_prev = t134;
-    st->anchor = t135;
-    st->xi = t143;
+    out->error = t16;
+    out->status = status | (t33 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t41 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t47 ? ASMCGEN_STATUS_SATURATED : 0u);
+    st->pf_pos = t76;
+    st->pf_vel = t102;
+    st->pf_acc = t130;
+    st->th_prev = t131;
+    st->f_prev = t132;
+    st->anchor = t133;
+    st->xi = t142;
 }

@@ -80,7 +80,7 @@ typedef struct {
     int32_t neg_c10; /**< [Q5.26] -c10 = -7.76472118, quantisation error 1.5e-09 */
     int32_t neg_c9; /**< [Q2.29] -c9 = -1.16859054, quantisation error 9.9e-11 */
     int32_t c12; /**< [Q1.30] c12 = 1.9221, quantisation error 8.3e-11 */
-    int32_t lead_over_2pi; /**< [Q-6.37] lead_over_2pi = 0.00127323954, quantisation error 3.3e-12 */
+    int32_t lead_over_2pi; /**< [Q-5.36] lead_over_2pi = 0.00127323954, quantisation error 4e-12 */
 } pid_params_t;
 
 /** State: RAM, one per axis. */
@@ -92,7 +92,7 @@ typedef struct {
     int32_t th_prev; /**< [rad, Q2.29] last accepted encoder angle */
     int32_t f_prev; /**< [N, Q11.20] previous load-cell reading */
     int32_t anchor; /**< [rad, Q2.29] angle at the last change of the load-cell reading */
-    int32_t xi; /**< [N*m, Q5.26] integral term Ki*int(e) */
+    int32_t xi; /**< [N*m, Q6.25] integral term Ki*int(e) */
     bool ready; /**< [1] true after a reset */
 } pid_state_t;
 

@@ -12,7 +12,7 @@
 #include "smc.h"
 
 const smc_params_t smc_params_default = {
-    .c1 = 13107200, /* 1600 in Q18.13 */
+    .c1 = 104857600, /* 1600 in Q15.16 */
     .c2 = 1342177280, /* 80 in Q7.24 */
     .c0 = -291599781, /* -2.17258767 in Q4.27 */
     .c3 = 1612403688, /* 48.0533745 in Q6.25 */
@@ -56,9 +56,9 @@ void smc_reset(smc_state_t *st, const smc_input_t *in)
     const int32_t in_theta = asmcgen_clamp_i32(in->theta, -268435456, 1610612736);
     const int32_t in_omega = asmcgen_clamp_i32(in->omega, -1677721600, 1677721600);
     const int32_t in_force = asmcgen_clamp_i32(in->force, -209715200, 2097152000);
-    const int32_t r4 = asmcgen_rsr32(in_theta, 1);
+    const int32_t r4 = asmcgen_rsr32_small(in_theta, 1);
     const int32_t r6 = 0;
-    const int32_t r7 = asmcgen_rsr32(in_force, 1);
+    const int32_t r7 = asmcgen_rsr32_small(in_force, 1);
     const int32_t r8 = 0;
     st->pf_pos = r4;
     st->pf_vel = in_omega;
@@ -85,101 +85,87 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
     }
     /* Inputs outside their declared ranges are clamped and flagged. */
     int32_t in_theta = in->theta;
-    if (in_theta < -268435456) {
-        in_theta = -268435456;
-        status = ASMCGEN_STATUS_INPUT_RANGE;
-    } else if (in_theta > 1610612736) {
-        in_theta = 1610612736;
+    if ((uint32_t)in_theta - (uint32_t)-268435456 > 1879048192u) { /* outside [-268435456, 1610612736] */
+        in_theta = (in_theta < -268435456) ? -268435456 : 1610612736;
         status = ASMCGEN_STATUS_INPUT_RANGE;
     }
     int32_t in_omega = in->omega;
-    if (in_omega < -1677721600) {
-        in_omega = -1677721600;
-        status = ASMCGEN_STATUS_INPUT_RANGE;
-    } else if (in_omega > 1677721600) {
-        in_omega = 1677721600;
+    if ((uint32_t)in_omega - (uint32_t)-1677721600 > 3355443200u) { /* outside [-1677721600, 1677721600] */
+        in_omega = (in_omega < -1677721600) ? -1677721600 : 1677721600;
         status = ASMCGEN_STATUS_INPUT_RANGE;
     }
     int32_t in_force_ref = in->force_ref;
-    if (in_force_ref < 0) {
-        in_force_ref = 0;
-        status = ASMCGEN_STATUS_INPUT_RANGE;
-    } else if (in_force_ref > 1468006400) {
-        in_force_ref = 1468006400;
+    if ((uint32_t)in_force_ref - (uint32_t)0 > 1468006400u) { /* outside [0, 1468006400] */
+        in_force_ref = (in_force_ref < 0) ? 0 : 1468006400;
         status = ASMCGEN_STATUS_INPUT_RANGE;
     }
     int32_t in_force = in->force;
-    if (in_force < -209715200) {
-        in_force = -209715200;
-        status = ASMCGEN_STATUS_INPUT_RANGE;
-    } else if (in_force > 2097152000) {
-        in_force = 2097152000;
+    if ((uint32_t)in_force - (uint32_t)-209715200 > 2306867200u) { /* outside [-209715200, 2097152000] */
+        in_force = (in_force < -209715200) ? -209715200 : 2097152000;
         status = ASMCGEN_STATUS_INPUT_RANGE;
     }
     /* Outputs from the present state and inputs, then the next state. */
-    const int32_t t13 = asmcgen_rsr32(in_theta, 1);
-    const int32_t t14 = - t13;
-    const int32_t t15 = asmcgen_rsr32(st->pf_pos, 1);
-    const int32_t t16 = asmcgen_rsr32(in_theta, 2);
-    const int32_t t17 = - t16;
-    const int32_t t18 = t15 + t17;
-    const int32_t t26 = asmcgen_rsr32(st->pf_vel, 6);
-    const int32_t t27 = asmcgen_rsr32(in_omega, 6);
-    const int32_t t28 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t26, 32) - asmcgen_lsl64((int64_t)t27, 32) + asmcgen_mul64(p->c1, st->ie) + asmcgen_mul64(p->c2, t18)), 32); /* in range by construction */
-    const int32_t t34 = asmcgen_sgn_i32(t28);
-    const int32_t t44 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c0, in_omega) + asmcgen_mul64(p->c3, t18) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_lsl64(asmcgen_mulsgn64(p->k_sw, t34), 32)), 32); /* in range by construction */
-    const int32_t t45 = asmcgen_rsr32(st->th_prev, 1);
-    const int32_t t46 = t45 + t14;
-    const int32_t t47 = asmcgen_abs32(t46);
-    const bool t50 = t47 > p->jump_max;
-    const bool t51 = st->f_prev == asmcgen_rsr32(in_force, 1);
-    const int32_t t52 = asmcgen_rsr32(st->anchor, 1);
-    const int32_t t53 = t52 + t14;
-    const int32_t t54 = asmcgen_abs32(t53);
-    const bool t57 = t54 > p->stuck_angle;
-    const bool t58 = t51 && t57;
-    const bool t59 = !t50;
-    const int32_t t60 = asmcgen_abs32(t44);
-    const bool t63 = t60 > p->torque_limit;
-    const bool t64 = t59 && t63;
-    const int32_t t66 = -8388608;
-    const int32_t t67 = asmcgen_max_i32(t66, t44);
-    const int32_t t68 = asmcgen_min_i32(p->torque_limit, t67);
-    const int32_t t70 = 0;
-    const int32_t t71 = t50 ? t70 : t68;
-    const int32_t t88 = -266794;
-    const int32_t t90 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t88, st->pf_pos) + asmcgen_mul64(p->c6, st->pf_acc) + asmcgen_mul64(p->c7, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c8, in_force_ref), 1)), 32); /* in range by construction */
-    const int32_t t91 = asmcgen_rsr32(t90, 5);
-    const int32_t t92 = asmcgen_add_sat32(st->pf_pos, t91);
-    const int32_t t93 = t50 ? st->pf_pos : t92;
-    const int32_t t114 = -40152465;
-    const int32_t t116 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c10, st->pf_acc) + asmcgen_mul64(p->c12, in_force_ref) + asmcgen_mul64(t114, st->pf_vel) + asmcgen_mul64(p->neg_c11, st->pf_pos)), 32); /* in range by construction */
-    const int32_t t117 = asmcgen_rsr32(t116, 4);
-    const int32_t t118 = asmcgen_add_sat32(st->pf_vel, t117);
-    const int32_t t119 = t50 ? st->pf_vel : t118;
-    const int32_t t140 = -1010514823;
-    const int32_t t144 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t140, st->pf_acc) + asmcgen_mul64(p->c16, in_force_ref) + asmcgen_mul64(p->neg_c14, st->pf_vel) + asmcgen_mul64(p->neg_c15, st->pf_pos)), 32); /* in range by construction */
-    const int32_t t145 = asmcgen_rsr32(t144, 2);
-    const int32_t t146 = asmcgen_add_sat32(st->pf_acc, t145);
-    const int32_t t147 = t50 ? st->pf_acc : t146;
-    const int32_t t148 = t50 ? st->th_prev : in_theta;
-    const int32_t t149 = asmcgen_rsr32(in_force, 1);
-    const int32_t t150 = t51 ? st->anchor : in_theta;
-    const int32_t t156 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->Ts, t18)), 32); /* in range by construction */
-    const int32_t t157 = asmcgen_sat32(((int64_t)st->ie + asmcgen_lsl64((int64_t)t156, 3)));
-    const bool t158 = t50 || t64;
-    const int32_t t159 = t158 ? st->ie : t157;
+    const int32_t t13 = asmcgen_rsr32_small(in_theta, 1);
+    const int32_t t14 = asmcgen_rsr32(st->pf_pos, 1);
+    const int32_t t15 = asmcgen_rsr32_small(in_theta, 2);
+    const int32_t t16 = t14 - t15;
+    const int32_t t25 = asmcgen_rsr32(st->pf_vel, 6);
+    const int32_t t26 = asmcgen_rsr32_small(in_omega, 6);
+    const int32_t t27 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t25, 32) - asmcgen_lsl64((int64_t)t26, 32) + asmcgen_mul64(p->c1, st->ie) + asmcgen_mul64(p->c2, t16)), 32); /* in range by construction */
+    const int32_t t33 = asmcgen_sgn_i32(t27);
+    const int32_t t43 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c0, in_omega) + asmcgen_mul64(p->c3, t16) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_lsl64(asmcgen_mulsgn64(p->k_sw, t33), 32)), 32); /* in range by construction */
+    const int32_t t44 = asmcgen_rsr32(st->th_prev, 1);
+    const int32_t t45 = t44 - t13;
+    const int32_t t46 = asmcgen_abs32(t45);
+    const bool t49 = t46 > p->jump_max;
+    const bool t50 = st->f_prev == asmcgen_rsr32_small(in_force, 1);
+    const int32_t t51 = asmcgen_rsr32(st->anchor, 1);
+    const int32_t t52 = t51 - t13;
+    const int32_t t53 = asmcgen_abs32(t52);
+    const bool t56 = t53 > p->stuck_angle;
+    const bool t57 = t50 && t56;
+    const bool t58 = !t49;
+    const int32_t t59 = asmcgen_abs32(t43);
+    const bool t62 = t59 > p->torque_limit;
+    const bool t63 = t58 && t62;
+    const int32_t t65 = -8388608;
+    const int32_t t66 = asmcgen_max_i32(t65, t43);
+    const int32_t t67 = asmcgen_min_i32(p->torque_limit, t66);
+    const int32_t t69 = 0;
+    const int32_t t70 = t49 ? t69 : t67;
+    const int32_t t87 = -266794;
+    const int32_t t89 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t87, st->pf_pos) + asmcgen_mul64(p->c6, st->pf_acc) + asmcgen_mul64(p->c7, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c8, in_force_ref), 1)), 32); /* in range by construction */
+    const int32_t t90 = asmcgen_rsr32_small(t89, 5);
+    const int32_t t91 = asmcgen_add_sat32(st->pf_pos, t90);
+    const int32_t t92 = t49 ? st->pf_pos : t91;
+    const int32_t t113 = -40152465;
+    const int32_t t115 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c10, st->pf_acc) + asmcgen_mul64(p->c12, in_force_ref) + asmcgen_mul64(t113, st->pf_vel) + asmcgen_mul64(p->neg_c11, st->pf_pos)), 32); /* in range by construction */
+    const int32_t t116 = asmcgen_rsr32_small(t115, 4);
+    const int32_t t117 = asmcgen_add_sat32(st->pf_vel, t116);
+    const int32_t t118 = t49 ? st->pf_vel : t117;
+    const int32_t t139 = -1010514823;
+    const int32_t t143 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t139, st->pf_acc) + asmcgen_mul64(p->c16, in_force_ref) + asmcgen_mul64(p->neg_c14, st->pf_vel) + asmcgen_mul64(p->neg_c15, st->pf_pos)), 32); /* in range by construction */
+    const int32_t t144 = asmcgen_rsr32_small(t143, 2);
+    const int32_t t145 = asmcgen_add_sat32(st->pf_acc, t144);
+    const int32_t t146 = t49 ? st->pf_acc : t145;
+    const int32_t t147 = t49 ? st->th_prev : in_theta;
+    const int32_t t148 = asmcgen_rsr32_small(in_force, 1);
+    const int32_t t149 = t50 ? st->anchor : in_theta;
+    const int32_t t155 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->Ts, t16)), 32); /* in range by construction */
+    const int32_t t156 = asmcgen_add_sat32(st->ie, t155);
+    const bool t157 = t49 || t63;
+    const int32_t t158 = t157 ? st->ie : t156;
     /* Outputs first: they may read the present state. */
-    out->torque = t71;
+    out->torque = t70;
     out->theta_d = st->pf_pos;
-    out->error = t18;
-    out->s = t28;
-    out->status = status | (t50 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t58 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t64 ? ASMCGEN_STATUS_SATURATED : 0u);
-    st->pf_pos = t93;
-    st->pf_vel = t119;
-    st->pf_acc = t147;
-    st->th_prev = t148;
-    st->f_prev = t149;
-    st->anchor = t150;
-    st->ie = t159;
+    out->error = t16;
+    out->s = t27;
+    out->status = status | (t49 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t57 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t63 ? ASMCGEN_STATUS_SATURATED : 0u);
+    st->pf_pos = t92;
+    st->pf_vel = t118;
+    st->pf_acc = t146;
+    st->th_prev = t147;
+    st->f_prev = t148;
+    st->anchor = t149;
+    st->ie = t158;
 }
