@@ -24,6 +24,33 @@ switch typedef union unsigned void volatile while _Bool _Complex _Imaginary bool
 _UNIT_SYMBOLS = {n: sp.Symbol(n, positive=True) for n in ("N", "m", "s", "kg", "A")}
 
 
+
+def _range_bits(lo: float, hi: float, u: str) -> str:
+    """A test on the IEEE-754 binary32 bit pattern u of an input that is true only for a value
+    inside [lo, hi] (false for NaN, infinities and anything outside; it may be false for a few
+    values inside, -0.0 for instance, which then take the exact slow path). Unsigned order of
+    the patterns is the order of the values among non-negative floats, and of the magnitudes
+    among negative ones."""
+    import struct
+
+    def b(x: float) -> int:
+        return struct.unpack("<I", struct.pack("<f", x))[0]
+
+    parts = []
+    if hi >= 0.0:  # the non-negative part [max(lo, 0), hi]
+        pos = f"({u} <= {b(hi):#010x}u)"
+        if lo > 0.0:
+            pos = f"(({u} >= {b(lo):#010x}u) && {pos})"
+        parts.append(pos)
+    if lo < 0.0:  # the negative part [lo, min(hi, 0)): magnitude below |lo| (and above |hi|)
+        if hi >= 0.0 and -lo == hi:
+            return f"(({u} & 0x7fffffffu) <= {b(hi):#010x}u)"
+        neg = f"(({u} ^ 0x80000000u) <= {b(-lo):#010x}u)"
+        if hi < 0.0:
+            neg = f"(({u} ^ 0x80000000u) >= {b(-hi):#010x}u) && {neg}"
+        parts.append(neg)
+    return "(" + " || ".join(parts) + ")"
+
 def check_identifier(name: str, what: str) -> str:
     if not C_IDENT.match(name) or name in C_KEYWORDS:
         raise ValueError(f"{what} '{name}': expected a C identifier (letters, digits, _), "
@@ -115,7 +142,11 @@ def controller_context(system: DiscreteSystem, param_values: Mapping[str, float]
     reset_printer = PRINTERS[numeric]({k: v for k, v in symbols.items()
                                        if not v.startswith("st->")}, name)
     ranges = {s.name: {"lo": c_float_literal(input_ranges[s.name].lo, numeric),
-                       "hi": c_float_literal(input_ranges[s.name].hi, numeric)}
+                       "hi": c_float_literal(input_ranges[s.name].hi, numeric),
+                       "fast": _range_bits(input_ranges[s.name].lo, input_ranges[s.name].hi,
+                                           f"u_{s.name}") if numeric == "float32" else
+                       f"(g.{s.name} >= {c_float_literal(input_ranges[s.name].lo, numeric)}) && "
+                       f"(g.{s.name} <= {c_float_literal(input_ranges[s.name].hi, numeric)})"}
               for s in system.inputs}
     reset = [{"state": sym.name, "expr": reset_printer.doprint(expr)} for sym, expr in system.reset]
 

@@ -755,6 +755,21 @@ class _Lowering:
         return (sign, ids[0], ids[1] if len(ids) > 1 else None)
 
 
+def _copied_input(expr: sp.Basic | None, state: str, input_frac: Mapping[str, int]) -> str | None:
+    """The one input a state copies, if its update only selects between itself and that input
+    (a last-value or anchor register), else None."""
+    if expr is None:
+        return None
+    values = [e for e, _ in expr.args] if isinstance(expr, sp.Piecewise) else [expr]
+    names = {v.name for v in values if isinstance(v, sp.Symbol)}
+    if len(names) != len(set(map(str, values))) or not all(isinstance(v, sp.Symbol) for v in values):
+        return None
+    sources = names - {state}
+    if len(sources) == 1 and next(iter(sources)) in input_frac:
+        return next(iter(sources))
+    return None
+
+
 def _strip_freeze(expr: sp.Basic, state: str) -> sp.Basic:
     """The update branch of Piecewise((x, frozen), (update, True))."""
     if isinstance(expr, sp.Piecewise) and len(expr.args) == 2:
@@ -881,6 +896,8 @@ def build_program(system: DiscreteSystem, values: Mapping[str, float],
                                rlo=i["lo_raw"], rhi=i["hi_raw"]))
             low.symbols[i["name"]] = nid
 
+    step = {sym.name: e for sym, e in system.step}
+    input_frac = {i["name"]: i["frac"] for i in inputs}
     # A state updated as x + delta never uses bits finer than its delta: when the delta comes
     # out coarser (its coefficient cannot reach the state's resolution), the state takes the
     # delta's format and the program is lowered again, so the update is one 32-bit addition.
@@ -890,8 +907,11 @@ def build_program(system: DiscreteSystem, values: Mapping[str, float],
         for s in system.states:
             iv, source = ranges[s.name]
             frac = min(frac_for(iv.mag, margin), frac_cap.get(s.name, MAX_FRAC))
+            copied = _copied_input(step.get(f"{s.name}_next"), s.name, input_frac)
+            if copied is not None:  # it only ever holds an input's value: the input's format
+                frac = input_frac[copied]
             states.append({"name": s.name, "unit": s.unit, "doc": s.doc, "frac": frac, "range": iv,
-                           "source": source, "envelope": envelope[s.name]})
+                           "source": source, "envelope": envelope[s.name], "copies": copied})
         state_frac = {s["name"]: s["frac"] for s in states}
 
         low = start("t")

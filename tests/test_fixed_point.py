@@ -51,6 +51,9 @@ def test_ranges_contain_the_simulated_envelope(params, name):
     for s in prog.states:
         e = env[s["name"]]
         assert s["range"].lo <= e.lo and e.hi <= s["range"].hi, s["name"]
+        if s["copies"]:  # a register of an input's last value: the input's own format
+            assert s["frac"] == next(i["frac"] for i in prog.inputs if i["name"] == s["copies"])
+            continue
         # the format holds the range with the margin
         assert max(abs(s["range"].lo), abs(s["range"].hi)) * 1.25 * 2 ** s["frac"] <= INT32_MAX
     for o in prog.outputs:

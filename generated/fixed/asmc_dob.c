@@ -68,17 +68,16 @@ void asmc_dob_reset(asmc_dob_state_t *st, const asmc_dob_input_t *in)
     const int32_t in_force = asmcgen_clamp_i32(in->force, -209715200, 2097152000);
     const int32_t r4 = asmcgen_rsr32_small(in_theta, 1);
     const int32_t r6 = 0;
-    const int32_t r7 = asmcgen_rsr32_small(in_force, 1);
-    const int32_t r8 = 0;
-    const int32_t r15 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c5, in_omega) + asmcgen_mul64(p->lead_over_2pi, in_force)), 32); /* in range by construction */
+    const int32_t r7 = 0;
+    const int32_t r14 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c5, in_omega) + asmcgen_mul64(p->lead_over_2pi, in_force)), 32); /* in range by construction */
     st->pf_pos = r4;
     st->pf_vel = in_omega;
     st->pf_acc = r6;
     st->th_prev = in_theta;
-    st->f_prev = r7;
+    st->f_prev = in_force;
     st->anchor = in_theta;
-    st->ie = r8;
-    st->z = r15;
+    st->ie = r7;
+    st->z = r14;
     st->k = p->gain_init;
     st->ready = true;
 }
@@ -119,14 +118,19 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
         in_force = (in_force < -209715200) ? -209715200 : 2097152000;
         status = ASMCGEN_STATUS_INPUT_RANGE;
     }
-    /* Outputs from the present state and inputs, then the next state. */
+    /* Outputs from the present state and inputs, then the next state: each output is stored
+     * once computed, each state once nothing reads its present value any more. */
+    out->theta_d = st->pf_pos;
+    out->k = st->k;
     const int32_t t15 = asmcgen_rsr32_small(in_theta, 1);
     const int32_t t16 = asmcgen_rsr32(st->pf_pos, 1);
     const int32_t t17 = asmcgen_rsr32_small(in_theta, 2);
     const int32_t t18 = t16 - t17;
+    out->error = t18;
     const int32_t t27 = asmcgen_rsr32(st->pf_vel, 6);
     const int32_t t28 = asmcgen_rsr32_small(in_omega, 6);
     const int32_t t29 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t27, 32) - asmcgen_lsl64((int64_t)t28, 32) + asmcgen_mul64(p->c1, st->ie) + asmcgen_mul64(p->c2, t18)), 32); /* in range by construction */
+    out->s = t29;
     const int32_t t33 = asmcgen_sgn_i32(t29);
     const int32_t t40 = asmcgen_rsr32(st->z, 2);
     const int32_t t41 = asmcgen_rsr32(st->k, 9);
@@ -136,7 +140,8 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
     const int32_t t45 = t44 - t15;
     const int32_t t46 = asmcgen_abs32(t45);
     const bool t49 = t46 > p->jump_max;
-    const bool t50 = st->f_prev == asmcgen_rsr32_small(in_force, 1);
+    const bool t50 = st->f_prev == in_force;
+    st->f_prev = in_force;
     const int32_t t51 = asmcgen_rsr32(st->anchor, 1);
     const int32_t t52 = t51 - t15;
     const int32_t t53 = asmcgen_abs32(t52);
@@ -152,8 +157,10 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
     const int32_t t68 = asmcgen_min_i32(p->torque_limit, t67);
     const int32_t t70 = 0;
     const int32_t t71 = t49 ? t70 : t68;
+    out->torque = t71;
     const int32_t t76 = asmcgen_rsr32(st->z, 1);
     const int32_t t77 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t76, 32) + asmcgen_mul64(p->neg_c5, in_omega)), 32); /* in range by construction */
+    out->td_hat = t77;
     const int32_t t94 = -266794;
     const int32_t t96 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t94, st->pf_pos) + asmcgen_mul64(p->c7, st->pf_acc) + asmcgen_mul64(p->c8, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c9, in_force_ref), 1)), 32); /* in range by construction */
     const int32_t t97 = asmcgen_rsr32_small(t96, 5);
@@ -166,47 +173,38 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
     const int32_t t125 = t49 ? st->pf_vel : t124;
     const int32_t t146 = -1010514823;
     const int32_t t150 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t146, st->pf_acc) + asmcgen_mul64(p->c17, in_force_ref) + asmcgen_mul64(p->neg_c15, st->pf_vel) + asmcgen_mul64(p->neg_c16, st->pf_pos)), 32); /* in range by construction */
+    st->pf_pos = t99;
+    st->pf_vel = t125;
     const int32_t t151 = asmcgen_rsr32_small(t150, 2);
     const int32_t t152 = asmcgen_add_sat32(st->pf_acc, t151);
     const int32_t t153 = t49 ? st->pf_acc : t152;
-    const int32_t t154 = t49 ? st->th_prev : in_theta;
-    const int32_t t155 = asmcgen_rsr32_small(in_force, 1);
-    const int32_t t156 = t50 ? st->anchor : in_theta;
-    const int32_t t162 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->Ts, t18)), 32); /* in range by construction */
-    const int32_t t163 = asmcgen_add_sat32(st->ie, t162);
-    const int32_t t164 = t64 ? st->ie : t163;
-    const int32_t t179 = -409044504;
-    const int32_t t180 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t179, st->z) + asmcgen_mul64(p->c19, t71) + asmcgen_mul64(p->c20, in_omega)), 32); /* in range by construction */
-    const int32_t t181 = asmcgen_add_sat32(st->z, t180);
-    const int32_t t182 = t49 ? st->z : t181;
-    const bool t188 = st->k > p->adapt_eta;
-    const int32_t t193 = 52429;
-    const int32_t t194 = t43 * 2 - t193;
-    const int32_t t195 = asmcgen_sgn_i32(t194);
-    const int32_t t197 = 1099511628;
-    const int32_t t198 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t197, t43)), 32); /* in range by construction */
-    const int32_t t199 = asmcgen_mulsgn32(t198, t195) * 8;
-    const int32_t t200 = 5369;
-    const int32_t t201 = t188 ? t199 : t200;
-    const int32_t t206 = asmcgen_add_sat32(st->k, t201);
-    const int32_t t207 = asmcgen_max_i32(p->adapt_eta, t206);
-    const int32_t t208 = asmcgen_min_i32(p->gain_max, t207);
-    const int32_t t209 = t64 ? st->k : t208;
-    /* Outputs first: they may read the present state. */
-    out->torque = t71;
-    out->theta_d = st->pf_pos;
-    out->error = t18;
-    out->s = t29;
-    out->k = st->k;
-    out->td_hat = t77;
-    out->status = status | (t49 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t57 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t63 ? ASMCGEN_STATUS_SATURATED : 0u);
-    st->pf_pos = t99;
-    st->pf_vel = t125;
     st->pf_acc = t153;
+    const int32_t t154 = t49 ? st->th_prev : in_theta;
     st->th_prev = t154;
-    st->f_prev = t155;
-    st->anchor = t156;
-    st->ie = t164;
-    st->z = t182;
-    st->k = t209;
+    const int32_t t155 = t50 ? st->anchor : in_theta;
+    st->anchor = t155;
+    const int32_t t161 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->Ts, t18)), 32); /* in range by construction */
+    const int32_t t162 = asmcgen_add_sat32(st->ie, t161);
+    const int32_t t163 = t64 ? st->ie : t162;
+    st->ie = t163;
+    const int32_t t178 = -409044504;
+    const int32_t t179 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t178, st->z) + asmcgen_mul64(p->c19, t71) + asmcgen_mul64(p->c20, in_omega)), 32); /* in range by construction */
+    const int32_t t180 = asmcgen_add_sat32(st->z, t179);
+    const int32_t t181 = t49 ? st->z : t180;
+    st->z = t181;
+    const bool t187 = st->k > p->adapt_eta;
+    const int32_t t192 = 52429;
+    const int32_t t193 = t43 * 2 - t192;
+    const int32_t t194 = asmcgen_sgn_i32(t193);
+    const int32_t t196 = 1099511628;
+    const int32_t t197 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t196, t43)), 32); /* in range by construction */
+    const int32_t t198 = asmcgen_mulsgn32(t197, t194) * 8;
+    const int32_t t199 = 5369;
+    const int32_t t200 = t187 ? t198 : t199;
+    const int32_t t205 = asmcgen_add_sat32(st->k, t200);
+    const int32_t t206 = asmcgen_max_i32(p->adapt_eta, t205);
+    const int32_t t207 = asmcgen_min_i32(p->gain_max, t206);
+    const int32_t t208 = t64 ? st->k : t207;
+    st->k = t208;
+    out->status = status | (t49 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t57 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t63 ? ASMCGEN_STATUS_SATURATED : 0u);
 }

@@ -55,15 +55,14 @@ void pid_reset(pid_state_t *st, const pid_input_t *in)
     const int32_t in_force = asmcgen_clamp_i32(in->force, -209715200, 2097152000);
     const int32_t r4 = asmcgen_rsr32_small(in_theta, 1);
     const int32_t r6 = 0;
-    const int32_t r7 = asmcgen_rsr32_small(in_force, 1);
-    const int32_t r12 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->lead_over_2pi, in_force)), 32); /* in range by construction */
+    const int32_t r11 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->lead_over_2pi, in_force)), 32); /* in range by construction */
     st->pf_pos = r4;
     st->pf_vel = in_omega;
     st->pf_acc = r6;
     st->th_prev = in_theta;
-    st->f_prev = r7;
+    st->f_prev = in_force;
     st->anchor = in_theta;
-    st->xi = r12;
+    st->xi = r11;
     st->ready = true;
 }
 
@@ -100,11 +99,14 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
         in_force = (in_force < -209715200) ? -209715200 : 2097152000;
         status = ASMCGEN_STATUS_INPUT_RANGE;
     }
-    /* Outputs from the present state and inputs, then the next state. */
+    /* Outputs from the present state and inputs, then the next state: each output is stored
+     * once computed, each state once nothing reads its present value any more. */
+    out->theta_d = st->pf_pos;
     const int32_t t13 = asmcgen_rsr32_small(in_theta, 1);
     const int32_t t14 = asmcgen_rsr32(st->pf_pos, 1);
     const int32_t t15 = asmcgen_rsr32_small(in_theta, 2);
     const int32_t t16 = t14 - t15;
+    out->error = t16;
     const int32_t t18 = asmcgen_rsr32(st->pf_vel, 1);
     const int32_t t19 = asmcgen_rsr32_small(in_omega, 1);
     const int32_t t20 = t18 - t19;
@@ -114,7 +116,8 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     const int32_t t29 = t28 - t13;
     const int32_t t30 = asmcgen_abs32(t29);
     const bool t33 = t30 > p->jump_max;
-    const bool t34 = st->f_prev == asmcgen_rsr32_small(in_force, 1);
+    const bool t34 = st->f_prev == in_force;
+    st->f_prev = in_force;
     const int32_t t35 = asmcgen_rsr32(st->anchor, 1);
     const int32_t t36 = t35 - t13;
     const int32_t t37 = asmcgen_abs32(t36);
@@ -129,6 +132,7 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     const int32_t t51 = asmcgen_min_i32(p->torque_limit, t50);
     const int32_t t53 = 0;
     const int32_t t54 = t33 ? t53 : t51;
+    out->torque = t54;
     const int32_t t71 = -266794;
     const int32_t t73 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t71, st->pf_pos) + asmcgen_mul64(p->c1, st->pf_acc) + asmcgen_mul64(p->c2, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c3, in_force_ref), 1)), 32); /* in range by construction */
     const int32_t t74 = asmcgen_rsr32_small(t73, 5);
@@ -141,26 +145,20 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     const int32_t t102 = t33 ? st->pf_vel : t101;
     const int32_t t124 = -1010514823;
     const int32_t t127 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c11, in_force_ref) + asmcgen_mul64(t124, st->pf_acc) + asmcgen_mul64(p->neg_c10, st->pf_pos) + asmcgen_mul64(p->neg_c9, st->pf_vel)), 32); /* in range by construction */
+    st->pf_pos = t76;
+    st->pf_vel = t102;
     const int32_t t128 = asmcgen_rsr32_small(t127, 2);
     const int32_t t129 = asmcgen_add_sat32(st->pf_acc, t128);
     const int32_t t130 = t33 ? st->pf_acc : t129;
-    const int32_t t131 = t33 ? st->th_prev : in_theta;
-    const int32_t t132 = asmcgen_rsr32_small(in_force, 1);
-    const int32_t t133 = t34 ? st->anchor : in_theta;
-    const int32_t t139 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c12, t16)), 32); /* in range by construction */
-    const int32_t t140 = asmcgen_add_sat32(st->xi, t139);
-    const bool t141 = t33 || t47;
-    const int32_t t142 = t141 ? st->xi : t140;
-    /* Outputs first: they may read the present state. */
-    out->torque = t54;
-    out->theta_d = st->pf_pos;
-    out->error = t16;
-    out->status = status | (t33 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t41 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t47 ? ASMCGEN_STATUS_SATURATED : 0u);
-    st->pf_pos = t76;
-    st->pf_vel = t102;
     st->pf_acc = t130;
+    const int32_t t131 = t33 ? st->th_prev : in_theta;
     st->th_prev = t131;
-    st->f_prev = t132;
-    st->anchor = t133;
-    st->xi = t142;
+    const int32_t t132 = t34 ? st->anchor : in_theta;
+    st->anchor = t132;
+    const int32_t t138 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c12, t16)), 32); /* in range by construction */
+    const int32_t t139 = asmcgen_add_sat32(st->xi, t138);
+    const bool t140 = t33 || t47;
+    const int32_t t141 = t140 ? st->xi : t139;
+    st->xi = t141;
+    out->status = status | (t33 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t41 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t47 ? ASMCGEN_STATUS_SATURATED : 0u);
 }

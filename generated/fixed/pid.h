@@ -90,7 +90,7 @@ typedef struct {
     int32_t pf_vel; /**< [rad/s, Q6.25] theta_d' */
     int32_t pf_acc; /**< [rad/s^2, Q11.20] theta_d'' */
     int32_t th_prev; /**< [rad, Q2.29] last accepted encoder angle */
-    int32_t f_prev; /**< [N, Q11.20] previous load-cell reading */
+    int32_t f_prev; /**< [N, Q10.21] previous load-cell reading */
     int32_t anchor; /**< [rad, Q2.29] angle at the last change of the load-cell reading */
     int32_t xi; /**< [N*m, Q6.25] integral term Ki*int(e) */
     bool ready; /**< [1] true after a reset */

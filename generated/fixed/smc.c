@@ -58,15 +58,14 @@ void smc_reset(smc_state_t *st, const smc_input_t *in)
     const int32_t in_force = asmcgen_clamp_i32(in->force, -209715200, 2097152000);
     const int32_t r4 = asmcgen_rsr32_small(in_theta, 1);
     const int32_t r6 = 0;
-    const int32_t r7 = asmcgen_rsr32_small(in_force, 1);
-    const int32_t r8 = 0;
+    const int32_t r7 = 0;
     st->pf_pos = r4;
     st->pf_vel = in_omega;
     st->pf_acc = r6;
     st->th_prev = in_theta;
-    st->f_prev = r7;
+    st->f_prev = in_force;
     st->anchor = in_theta;
-    st->ie = r8;
+    st->ie = r7;
     st->ready = true;
 }
 
@@ -104,21 +103,26 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
         in_force = (in_force < -209715200) ? -209715200 : 2097152000;
         status = ASMCGEN_STATUS_INPUT_RANGE;
     }
-    /* Outputs from the present state and inputs, then the next state. */
+    /* Outputs from the present state and inputs, then the next state: each output is stored
+     * once computed, each state once nothing reads its present value any more. */
+    out->theta_d = st->pf_pos;
     const int32_t t13 = asmcgen_rsr32_small(in_theta, 1);
     const int32_t t14 = asmcgen_rsr32(st->pf_pos, 1);
     const int32_t t15 = asmcgen_rsr32_small(in_theta, 2);
     const int32_t t16 = t14 - t15;
+    out->error = t16;
     const int32_t t25 = asmcgen_rsr32(st->pf_vel, 6);
     const int32_t t26 = asmcgen_rsr32_small(in_omega, 6);
     const int32_t t27 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t25, 32) - asmcgen_lsl64((int64_t)t26, 32) + asmcgen_mul64(p->c1, st->ie) + asmcgen_mul64(p->c2, t16)), 32); /* in range by construction */
+    out->s = t27;
     const int32_t t33 = asmcgen_sgn_i32(t27);
     const int32_t t43 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c0, in_omega) + asmcgen_mul64(p->c3, t16) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_lsl64(asmcgen_mulsgn64(p->k_sw, t33), 32)), 32); /* in range by construction */
     const int32_t t44 = asmcgen_rsr32(st->th_prev, 1);
     const int32_t t45 = t44 - t13;
     const int32_t t46 = asmcgen_abs32(t45);
     const bool t49 = t46 > p->jump_max;
-    const bool t50 = st->f_prev == asmcgen_rsr32_small(in_force, 1);
+    const bool t50 = st->f_prev == in_force;
+    st->f_prev = in_force;
     const int32_t t51 = asmcgen_rsr32(st->anchor, 1);
     const int32_t t52 = t51 - t13;
     const int32_t t53 = asmcgen_abs32(t52);
@@ -133,6 +137,7 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
     const int32_t t67 = asmcgen_min_i32(p->torque_limit, t66);
     const int32_t t69 = 0;
     const int32_t t70 = t49 ? t69 : t67;
+    out->torque = t70;
     const int32_t t87 = -266794;
     const int32_t t89 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t87, st->pf_pos) + asmcgen_mul64(p->c6, st->pf_acc) + asmcgen_mul64(p->c7, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c8, in_force_ref), 1)), 32); /* in range by construction */
     const int32_t t90 = asmcgen_rsr32_small(t89, 5);
@@ -145,27 +150,20 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
     const int32_t t118 = t49 ? st->pf_vel : t117;
     const int32_t t139 = -1010514823;
     const int32_t t143 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t139, st->pf_acc) + asmcgen_mul64(p->c16, in_force_ref) + asmcgen_mul64(p->neg_c14, st->pf_vel) + asmcgen_mul64(p->neg_c15, st->pf_pos)), 32); /* in range by construction */
+    st->pf_pos = t92;
+    st->pf_vel = t118;
     const int32_t t144 = asmcgen_rsr32_small(t143, 2);
     const int32_t t145 = asmcgen_add_sat32(st->pf_acc, t144);
     const int32_t t146 = t49 ? st->pf_acc : t145;
-    const int32_t t147 = t49 ? st->th_prev : in_theta;
-    const int32_t t148 = asmcgen_rsr32_small(in_force, 1);
-    const int32_t t149 = t50 ? st->anchor : in_theta;
-    const int32_t t155 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->Ts, t16)), 32); /* in range by construction */
-    const int32_t t156 = asmcgen_add_sat32(st->ie, t155);
-    const bool t157 = t49 || t63;
-    const int32_t t158 = t157 ? st->ie : t156;
-    /* Outputs first: they may read the present state. */
-    out->torque = t70;
-    out->theta_d = st->pf_pos;
-    out->error = t16;
-    out->s = t27;
-    out->status = status | (t49 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t57 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t63 ? ASMCGEN_STATUS_SATURATED : 0u);
-    st->pf_pos = t92;
-    st->pf_vel = t118;
     st->pf_acc = t146;
+    const int32_t t147 = t49 ? st->th_prev : in_theta;
     st->th_prev = t147;
-    st->f_prev = t148;
-    st->anchor = t149;
-    st->ie = t158;
+    const int32_t t148 = t50 ? st->anchor : in_theta;
+    st->anchor = t148;
+    const int32_t t154 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->Ts, t16)), 32); /* in range by construction */
+    const int32_t t155 = asmcgen_add_sat32(st->ie, t154);
+    const bool t156 = t49 || t63;
+    const int32_t t157 = t156 ? st->ie : t155;
+    st->ie = t157;
+    out->status = status | (t49 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t57 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t63 ? ASMCGEN_STATUS_SATURATED : 0u);
 }

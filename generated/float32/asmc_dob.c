@@ -23,6 +23,13 @@ static inline float asmc_dob_mulsgn(float y, float x)
 {
     return (x > 0.0f) ? y : ((x < 0.0f) ? -y : 0.0f);
 }
+/* The bit pattern of an IEEE-754 binary32 (a union read: defined in C99). */
+static inline uint32_t asmc_dob_bits(float x)
+{
+    union { float f; uint32_t u; } v;
+    v.f = x;
+    return v.u;
+}
 /* x - x is 0 for every finite x and NaN for NaN and +-inf (no <math.h> needed). */
 static inline bool asmc_dob_finite(float x) { return (x - x) == 0.0f; }
 
@@ -133,21 +140,28 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
         asmc_dob_fault(out, ASMCGEN_STATUS_NOT_READY);
         return;
     }
-    /* One comparison per bound: NaN fails every one, so an input that is not finite or is
-     * outside its declared range takes the slow path, the common case none. */
     asmc_dob_input_t g = *in;
     uint32_t status = 0u;
-    if (!((g.theta >= -0.5f) && (g.theta <= 3.0f) && (g.omega >= -50.0f) && (g.omega <= 50.0f) && (g.force_ref >= 0.0f) && (g.force_ref <= 700.0f) && (g.force >= -100.0f) && (g.force <= 1000.0f))) {
+    /* Fast path on the IEEE-754 bit patterns: true only for a finite input inside its
+     * declared range (NaN and infinities fail it); anything else takes the exact slow path. */
+    const uint32_t u_theta = asmc_dob_bits(g.theta);
+    const uint32_t u_omega = asmc_dob_bits(g.omega);
+    const uint32_t u_force_ref = asmc_dob_bits(g.force_ref);
+    const uint32_t u_force = asmc_dob_bits(g.force);
+    if (!(((u_theta <= 0x40400000u) || ((u_theta ^ 0x80000000u) <= 0x3f000000u)) && ((u_omega & 0x7fffffffu) <= 0x42480000u) && ((u_force_ref <= 0x442f0000u)) && ((u_force <= 0x447a0000u) || ((u_force ^ 0x80000000u) <= 0x42c80000u)))) {
         if (!asmc_dob_finite((g.theta - g.theta) + (g.omega - g.omega) + (g.force_ref - g.force_ref) + (g.force - g.force))) {
             asmc_dob_fault(out, ASMCGEN_STATUS_INPUT_FAULT);
             return;
         }
-        /* finite, so some input is outside its range: clamp and flag */
-        g.theta = asmc_dob_min(asmc_dob_max(g.theta, -0.5f), 3.0f);
-        g.omega = asmc_dob_min(asmc_dob_max(g.omega, -50.0f), 50.0f);
-        g.force_ref = asmc_dob_min(asmc_dob_max(g.force_ref, 0.0f), 700.0f);
-        g.force = asmc_dob_min(asmc_dob_max(g.force, -100.0f), 1000.0f);
-        status = ASMCGEN_STATUS_INPUT_RANGE;
+        /* Inputs outside their declared ranges are clamped and flagged. */
+        if (g.theta < -0.5f) { g.theta = -0.5f; status = ASMCGEN_STATUS_INPUT_RANGE; }
+        else if (g.theta > 3.0f) { g.theta = 3.0f; status = ASMCGEN_STATUS_INPUT_RANGE; }
+        if (g.omega < -50.0f) { g.omega = -50.0f; status = ASMCGEN_STATUS_INPUT_RANGE; }
+        else if (g.omega > 50.0f) { g.omega = 50.0f; status = ASMCGEN_STATUS_INPUT_RANGE; }
+        if (g.force_ref < 0.0f) { g.force_ref = 0.0f; status = ASMCGEN_STATUS_INPUT_RANGE; }
+        else if (g.force_ref > 700.0f) { g.force_ref = 700.0f; status = ASMCGEN_STATUS_INPUT_RANGE; }
+        if (g.force < -100.0f) { g.force = -100.0f; status = ASMCGEN_STATUS_INPUT_RANGE; }
+        else if (g.force > 1000.0f) { g.force = 1000.0f; status = ASMCGEN_STATUS_INPUT_RANGE; }
     }
     /* Outputs from the present state and inputs, then the next state. */
     const float w0 = -g.theta;
