@@ -25,6 +25,13 @@ _UNIT_SYMBOLS = {n: sp.Symbol(n, positive=True) for n in ("N", "m", "s", "kg", "
 
 
 
+def _selects_only(expr: sp.Basic) -> bool:
+    """An update that only picks an input or a state (a last-value register): finite whenever
+    the inputs (tested) and the states (tested when stored) are, so it needs no test."""
+    values = [e for e, _ in expr.args] if isinstance(expr, sp.Piecewise) else [expr]
+    return all(isinstance(v, sp.Symbol) for v in values)
+
+
 def _range_bits(lo: float, hi: float, u: str) -> str:
     """A test on the IEEE-754 binary32 bit pattern u of an input that is true only for a value
     inside [lo, hi] (false for NaN, infinities and anything outside; it may be false for a few
@@ -152,6 +159,7 @@ def controller_context(system: DiscreteSystem, param_values: Mapping[str, float]
 
     body = " ".join(l["expr"] for l in locals_) + " " + " ".join(r["expr"] for r in reset)
     # min and max also clamp the inputs in reset
+    step_exprs = {sym.name: e for sym, e in system.step}
     helpers = sorted({h for h in ("abs", "min", "max", "sgn", "mulsgn") if f"{name}_{h}(" in body}
                      | {"min", "max"})
 
@@ -179,7 +187,7 @@ def controller_context(system: DiscreteSystem, param_values: Mapping[str, float]
         # what the step stores, and the torque: the other outputs come from the present state
         # (checked when it was stored) and the clamped inputs
         "finite_checks": [o["local"] for o in outputs if o["name"] == "torque"]
-        + [f"{s.name}_next" for s in system.states],
+        + [f"{s.name}_next" for s in system.states if not _selects_only(step_exprs[f"{s.name}_next"])],
         "reset": reset,
         "reset_uses_params": any("p->" in r["expr"] for r in reset),
         "reset_inputs": [s.name for s in system.inputs

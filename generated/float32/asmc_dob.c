@@ -192,7 +192,7 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
      * present state, tested when it was stored, and the clamped inputs): a sum with a NaN or
      * an infinity in it is not finite; finite terms of the size a state can reach cannot
      * overflow it. */
-    if (!asmc_dob_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + th_prev_next + f_prev_next + anchor_next + ie_next + z_next + k_next)) {
+    if (!asmc_dob_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + ie_next + z_next + k_next)) {
         asmc_dob_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
         return;
     }

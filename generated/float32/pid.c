@@ -157,7 +157,7 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
      * present state, tested when it was stored, and the clamped inputs): a sum with a NaN or
      * an infinity in it is not finite; finite terms of the size a state can reach cannot
      * overflow it. */
-    if (!pid_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + th_prev_next + f_prev_next + anchor_next + xi_next)) {
+    if (!pid_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + xi_next)) {
         pid_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
         return;
     }
