@@ -189,7 +189,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_generate(args: argparse.Namespace) -> int:
     import time
 
-    from codegen.generate import GenerateError, generate
+    from codegen.generate import GenerateError, generate, read_cost_table
 
     params = _load(args)
     if args.explain:
@@ -203,8 +203,9 @@ def cmd_generate(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("generated") / args.numeric
     t0 = time.perf_counter()
     try:
+        cost = read_cost_table(Path(args.cost), params) if args.cost else None
         files = generate(params, args.numeric, _controllers(args.controller), out,
-                         schedule=args.schedule)
+                         schedule=args.schedule, cost=cost)
     except GenerateError as exc:
         raise UserError(str(exc)) from None
     size = sum(len(t.encode()) for t in files.values())
@@ -269,7 +270,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         print(bench.table_text(rows))
         if args.cost_md:
             _atomic_write(Path(args.cost_md),
-                          bench.cost_markdown(rows, params["controller.sample_time_s"]).encode())
+                          bench.cost_markdown(rows, params["controller.sample_time_s"],
+                                              params.sha256()).encode())
             print(f"cost table: {args.cost_md}")
     if not args.targets_only:
         host = bench.host_throughput(params)
@@ -325,6 +327,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--explain", action="store_true",
                    help="with --numeric fixed: print the format table (signal, range, format, "
                         "resolution, worst-case error) of every controller")
+    g.add_argument("--cost", metavar="FILE",
+                   help="put the measured cost of the drop's controllers (the table `asmcgen "
+                        "bench --cost-md FILE` wrote for the same parameters, e.g. "
+                        "generated/COST.md) into the drop's README")
     g.add_argument("--controller", choices=CONTROLLER_CHOICES, default="all")
     g.add_argument("--out", metavar="DIR",
                    help="output folder (default: generated/<numeric>); an existing folder is "

@@ -20,7 +20,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import jinja2
 
@@ -84,8 +84,11 @@ def _command(numeric: str, controllers: Sequence[str], schedule: bool = False) -
 
 
 def drop_context(params: Params, numeric: str = "float32",
-                 controllers: Sequence[str] = CONTROLLERS, schedule: bool = False) -> dict[str, Any]:
+                 controllers: Sequence[str] = CONTROLLERS, schedule: bool = False,
+                 cost: Sequence[Mapping[str, str]] | None = None) -> dict[str, Any]:
     ctx = _controllers_context(params, numeric, controllers)
+    ctx["cost"] = [dict(r) for r in (cost or ()) if r["numeric"] == numeric
+                   and r["controller"] in controllers]
     if schedule:
         ctx["schedule"] = _schedule_context(params, numeric, ctx)
         ctx["drop"]["inputs_sha256"] = inputs_sha256(params, numeric, controllers, True)
@@ -342,8 +345,35 @@ def write_drop(files: dict[str, str], out: Path) -> None:
             shutil.rmtree(old, ignore_errors=True)
 
 
+COST_COLUMNS = ("core", "numeric", "opt", "controller", "instr. mean", "instr. worst",
+                "ROM (B)", "RAM (B)", "stack static / measured (B)", "clock", "CPU load")
+
+
+def read_cost_table(path: Path, params: Params) -> list[dict[str, str]]:
+    """The rows of a cost table written by `asmcgen bench --cost-md` for these parameters."""
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise GenerateError(f"{path}: cannot read the cost table: {exc.strerror}") from None
+    sha = next((line.split()[-1] for line in text.splitlines()
+                if line.startswith("Parameters sha256 ")), None)
+    if sha is None:
+        raise GenerateError(f"{path}: not a cost table of `asmcgen bench --cost-md` "
+                            "(no 'Parameters sha256' line)")
+    if sha != params.sha256():
+        raise GenerateError(f"{path}: measured for other parameters (sha256 {sha[:12]}..., these "
+                            f"are {params.sha256()[:12]}...): run `asmcgen bench --cost-md {path}` "
+                            "with the same parameters first")
+    rows = [[c.strip() for c in line.strip().strip("|").split("|")]
+            for line in text.splitlines() if line.startswith("|")]
+    if not rows or tuple(rows[0]) != COST_COLUMNS:
+        raise GenerateError(f"{path}: expected the columns {', '.join(COST_COLUMNS)}")
+    return [dict(zip(COST_COLUMNS, r)) for r in rows[2:]]
+
+
 def generate(params: Params, numeric: str = "float32", controllers: Sequence[str] = CONTROLLERS,
-             out: Path | str = "generated/float32", schedule: bool = False) -> dict[str, str]:
-    files = render_drop(drop_context(params, numeric, controllers, schedule))
+             out: Path | str = "generated/float32", schedule: bool = False,
+             cost: Sequence[Mapping[str, str]] | None = None) -> dict[str, str]:
+    files = render_drop(drop_context(params, numeric, controllers, schedule, cost))
     write_drop(files, Path(out))
     return files

@@ -102,9 +102,13 @@ def host_throughput(params: Params, repeat: int = 3) -> dict[str, float]:
     return out
 
 
-def cost_markdown(rows: list[dict[str, Any]], sample_time_s: float) -> str:
+def cost_markdown(rows: list[dict[str, Any]], sample_time_s: float, params_sha256: str) -> str:
+    """The table as markdown; ``asmcgen generate --cost`` reads it back into a drop's README
+    (``codegen.generate.read_cost_table``), so the parameters' hash is part of it."""
     lines = [
         "# Cost on target (measured by `asmcgen bench`)",
+        "",
+        f"Parameters sha256 {params_sha256}",
         "",
         "Instructions per `step` counted on an emulated core (Unicorn) over the golden vectors;",
         "ROM is .text + .rodata of the controller's object, RAM .data + .bss + the state struct;",

@@ -10,6 +10,9 @@ import pytest
 import codegen.cli as cli
 from codegen.cli import main
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+COST = os.path.join(ROOT, "generated", "COST.md")
+
 
 def run(args):
     """The command as a user runs it: a new process, its exit status and stderr."""
@@ -26,6 +29,10 @@ def run(args):
     (["simulate", "--controller", "lqr"], ["invalid choice"]),
     (["generate", "--numeric", "float16"], ["invalid choice"]),
     (["generate", "--explain"], ["--numeric fixed"]),
+    (["generate", "--cost", "/nonexistent/COST.md"], ["/nonexistent/COST.md", "cannot read the cost table"]),
+    (["generate", "--cost", os.path.join(ROOT, "README.md")], ["README.md", "not a cost table"]),
+    (["generate", "--cost", COST, "--set", "controller.sample_time_s=0.002"],
+     ["COST.md", "measured for other parameters"]),
     (["schedule", "--set", "layup.plies=0"], ["layup.plies", ">= 1"]),
     (["schedule", "--set", "layup.ply_thickness_mm=-0.1"], ["layup.ply_thickness_mm"]),
     (["bogus"], ["invalid choice"]),

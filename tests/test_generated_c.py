@@ -14,7 +14,7 @@ import pytest
 
 
 from codegen.cli import main
-from codegen.generate import GenerateError, drop_context, render_drop, write_drop
+from codegen.generate import GenerateError, drop_context, read_cost_table, render_drop, write_drop
 from codegen.params import load_params
 from codegen.vectors import SWITCH_MARGIN_ULPS, UNIT_ROUNDOFF, AmbiguityCheck, random_case
 from codegen.derive_control import derive_controller, param_values
@@ -35,8 +35,9 @@ STRICT = ["-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Wconversion", "-Wshado
 def drops(tmp_path_factory, params):
     base = tmp_path_factory.mktemp("drops")
     out = {}
+    cost = read_cost_table(ROOT / "generated" / "COST.md", params)
     for numeric in ("float32", "float64", "fixed"):
-        files = render_drop(drop_context(params, numeric))
+        files = render_drop(drop_context(params, numeric, cost=cost))
         write_drop(files, base / numeric)
         out[numeric] = base / numeric
     return out
@@ -412,3 +413,18 @@ def test_float32_fast_range_test_on_bit_patterns(lo, hi):
         fast = eval(expr, {"u": u})  # noqa: S307 -- our own generated expression
         assert not fast or inside, (hex(u), x)
         assert fast or not inside or u == 0x80000000, (hex(u), x)
+
+
+def test_drop_readme_carries_the_measured_cost(drops, params):
+    """Issue 5: the firmware engineer finds the cost in the drop's README: every row of
+    generated/COST.md for the drop's numeric type, with the CPU load at the sample time."""
+    cost = read_cost_table(ROOT / "generated" / "COST.md", params)
+    for numeric in ("float32", "fixed"):
+        readme = (drops[numeric] / "README.md").read_text()
+        rows = [r for r in cost if r["numeric"] == numeric]
+        assert rows
+        for r in rows:
+            assert (f"| {r['core']} | {r['opt']} | {r['controller']} | {r['instr. mean']} | "
+                    f"{r['instr. worst']} | {r['ROM (B)']} |") in readme
+            assert r["CPU load"].endswith("%") and r["clock"].endswith("MHz")
+    assert "Generate with `asmcgen generate --cost" in (drops["float64"] / "README.md").read_text()

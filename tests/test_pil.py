@@ -141,7 +141,7 @@ def test_committed_cost_table_is_current(params, builds):
         drops = bench.generate_drops(params, Path(tmp))
         rows = bench.target_costs(params, drops, Path(tmp))
     assert (ROOT / "generated" / "COST.md").read_text() == bench.cost_markdown(
-        rows, params["controller.sample_time_s"])
+        rows, params["controller.sample_time_s"], params.sha256())
     by = {(r["target"], r["opt"], r["controller"]): r for r in rows}
     for r in rows:
         assert 0 < r["instructions_mean"] <= r["instructions_worst"]
