@@ -10,7 +10,10 @@ Every signal is an ``int32_t`` with its own binary point: value = raw / 2^frac. 
    intermediate must lie inside its analysed range);
 2. lowers every assignment of the step to integer operations over nodes whose ranges come
    from interval arithmetic; each node gets the most fractional bits that hold its range times
-   (1 + margin) in an int32;
+   (1 + margin) in an int32, and an intermediate sum no more than hold every raw value its
+   operands can produce for any state bit pattern (``Node.rlo``/``rhi``), so that it never
+   saturates; a state gets its delta's format when that is coarser, and a register of an
+   input's last value the input's format;
 3. bounds the worst-case error of every node against exact arithmetic (quantised inputs,
    states and parameters, and every rounding), valid while no switching quantity (sgn argument,
    comparison) is within its own error bound of the threshold.
