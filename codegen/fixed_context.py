@@ -135,9 +135,11 @@ def _interleaved(prog: FixedProgram, nodes: list[Node], statements: list[str]) -
         m = re.match(r"st->(\w+)$", o["node"])
         if m:
             last_read[m.group(1)] = max(last_read.get(m.group(1), -1), at)
+    copies = any(re.match(r"st->(\w+)$", prog.next_state[s["name"]]) for s in prog.states)
     for s in prog.states:
         nxt = prog.next_state[s["name"]]
-        at = max(where.get(nxt, -1), last_read.get(s["name"], -1))
+        # a next value that is another state's present value itself: every store at the end
+        at = len(statements) - 1 if copies else max(where.get(nxt, -1), last_read.get(s["name"], -1))
         after.setdefault(at, []).append(f"st->{s['name']} = {nxt};")
     out = list(after.get(-1, []))
     for i, text in enumerate(statements):

@@ -220,11 +220,6 @@ class FixedProgram:
         self._index = {n.id: n for n in (*self.step, *self.reset)}
 
 
-def _rsr_max(x: int, s: int) -> int:
-    """Largest |floor(t / 2^s + 1/2)| over |t| <= x."""
-    return (x + (1 << (s - 1))) >> s if s > 0 else x << -s
-
-
 def _shift(x: int, s: int) -> int:
     """Raw x moved s bits to the right (rounding) or -s bits to the left (exact)."""
     return (x + (1 << (s - 1))) >> s if s > 0 else x << -s
@@ -372,13 +367,12 @@ class _Lowering:
             frac = frac_for(iv.mag, self.margin)
             if max_frac is not None:
                 frac = min(frac, max_frac)
+
         def sgn_product(a, b):  # x * sgn(y): a negation or nothing, not a multiplication
             return a is not None and b is not None and "sgn" in (self.n(a).op, self.n(b).op)
 
         products = any(a is not None and b is not None and not sgn_product(a, b)
                        for _, a, b in kinds)
-        units = [self.n(b).frac if a is None else (self.n(a).frac or 0) + self.n(b).frac
-                 for _, a, b in kinds if a is None or sgn_product(a, b)]
         given = kinds
         while True:
             if products:  # the high word: coefficients get the most bits
@@ -658,13 +652,9 @@ class _Lowering:
             return self.coef(float(expr))
         if isinstance(expr, sp.logic.boolalg.BooleanAtom):
             raise ValueError("constant condition")
-        if expr.is_Mul:
-            pw = [f for f in expr.args if isinstance(f, sp.Piecewise)]
-            rest = [f for f in expr.args if not isinstance(f, sp.Piecewise)]
-            if len(pw) == 1 and all(self._constant(f) for f in rest):
-                # c * Piecewise: the constant goes into every branch (folded there)
-                k = sp.Mul(*rest)
-                return self.lower(sp.Piecewise(*[(k * e, c) for e, c in pw[0].args]))
+        distributed = self._distributed(expr)
+        if distributed is not None:
+            return self.lower(distributed)
         if expr.is_Add:
             terms = [self._term(a) for a in expr.args]
             return self.sum(terms)
@@ -707,6 +697,18 @@ class _Lowering:
     def _constant(self, expr: sp.Basic) -> bool:
         return expr.is_Number or (isinstance(expr, sp.Symbol) and expr.name in self.params)
 
+    def _distributed(self, expr: sp.Basic) -> sp.Basic | None:
+        """c * Piecewise(...) with c a product of constants, as Piecewise((c * e_i, cond_i)),
+        so that c folds into each branch's coefficients; None for anything else."""
+        if not expr.is_Mul:
+            return None
+        pw = [f for f in expr.args if isinstance(f, sp.Piecewise)]
+        rest = [f for f in expr.args if not isinstance(f, sp.Piecewise)]
+        if len(pw) != 1 or not all(self._constant(f) for f in rest):
+            return None
+        k = sp.Mul(*rest)
+        return sp.Piecewise(*[(k * e, c) for e, c in pw[0].args])
+
     def lower_at(self, expr: sp.Basic, frac: int, own: str | None = None) -> str:
         """Lower ``expr`` so that its value comes out at ``frac`` (a state's format): clamps and
         branch selections are done at that frac, sums computed there directly (``own``: the
@@ -730,9 +732,8 @@ class _Lowering:
         return self.at(self.lower(expr), frac)
 
     def _term(self, expr: sp.Expr) -> tuple[int, str, str | None]:
-        if expr.is_Mul and sum(isinstance(f, sp.Piecewise) for f in expr.args) == 1 and all(
-                self._constant(f) for f in expr.args if not isinstance(f, sp.Piecewise)):
-            return (1, self.lower(expr), None)  # c * Piecewise, distributed by lower()
+        if self._distributed(expr) is not None:
+            return (1, self.lower(expr), None)
         coeff, factors = expr.as_coeff_mul()
         sign = 1
         if coeff.is_Number and float(coeff) < 0:
@@ -764,10 +765,9 @@ def _copied_input(expr: sp.Basic | None, state: str, input_frac: Mapping[str, in
     if expr is None:
         return None
     values = [e for e, _ in expr.args] if isinstance(expr, sp.Piecewise) else [expr]
-    names = {v.name for v in values if isinstance(v, sp.Symbol)}
-    if len(names) != len(set(map(str, values))) or not all(isinstance(v, sp.Symbol) for v in values):
+    if not all(isinstance(v, sp.Symbol) for v in values):
         return None
-    sources = names - {state}
+    sources = {v.name for v in values} - {state}
     if len(sources) == 1 and next(iter(sources)) in input_frac:
         return next(iter(sources))
     return None
