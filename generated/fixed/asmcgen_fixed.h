@@ -8,9 +8,10 @@
  */
 /*
  * A signal is an int32_t with a binary point: value = raw / 2^frac. Products are exact in
- * int64_t and summed in one 64-bit accumulator per expression, rounded once. Every helper is defined for every argument bit pattern it can receive from the
- * generated code: no signed overflow, no left shift of a negative value (left shifts are
- * multiplications), no division.
+ * int64_t and summed in one 64-bit accumulator per expression, rounded once. Every helper is
+ * defined for every argument bit pattern it can receive from the generated code: no signed
+ * overflow, no shift of a negative value (left shifts are multiplications, right shifts of a
+ * negative value are written on its complement), no division, no library call.
  * Rounding is to nearest, ties toward +infinity: floor(x / 2^s + 1/2).
  */
 #ifndef ASMCGEN_FIXED_H
