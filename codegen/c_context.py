@@ -13,7 +13,7 @@ import sympy as sp
 
 from codegen.c_printer import NUMERIC_TYPES, PRINTERS, c_float_literal
 from codegen.derive_control import FLAG_BITS
-from codegen.discrete import DiscreteSystem
+from codegen.discrete import DiscreteSystem, selected_symbols
 
 C_IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 C_KEYWORDS = frozenset("""auto break case char const continue default do double else enum extern
@@ -23,13 +23,6 @@ switch typedef union unsigned void volatile while _Bool _Complex _Imaginary bool
 
 _UNIT_SYMBOLS = {n: sp.Symbol(n, positive=True) for n in ("N", "m", "s", "kg", "A")}
 
-
-
-def _selects_only(expr: sp.Basic) -> bool:
-    """An update that only picks an input or a state (a last-value register): finite whenever
-    the inputs (tested) and the states (tested when stored) are, so it needs no test."""
-    values = [e for e, _ in expr.args] if isinstance(expr, sp.Piecewise) else [expr]
-    return all(isinstance(v, sp.Symbol) for v in values)
 
 
 def _range_bits(lo: float, hi: float, u: str) -> str:
@@ -185,9 +178,11 @@ def controller_context(system: DiscreteSystem, param_values: Mapping[str, float]
         "params": params,
         "locals": locals_,
         # what the step stores, and the torque: the other outputs come from the present state
-        # (checked when it was stored) and the clamped inputs
+        # (checked when it was stored) and the clamped inputs; an update that only picks an
+        # input or a state is finite whenever those are
         "finite_checks": [o["local"] for o in outputs if o["name"] == "torque"]
-        + [f"{s.name}_next" for s in system.states if not _selects_only(step_exprs[f"{s.name}_next"])],
+        + [f"{s.name}_next" for s in system.states
+           if selected_symbols(step_exprs[f"{s.name}_next"]) is None],
         "reset": reset,
         "reset_uses_params": any("p->" in r["expr"] for r in reset),
         "reset_inputs": [s.name for s in system.inputs

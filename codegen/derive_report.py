@@ -10,10 +10,6 @@ from codegen.derive_plant import derive_plant
 from codegen.params import Params
 
 
-def _fmt(expr: sp.Basic, latex: bool) -> str:
-    return sp.latex(expr) if latex else sp.sstr(expr)
-
-
 def _assign(lhs: str, rhs: sp.Basic, latex: bool) -> str:
     if latex:
         return f"  {sp.latex(sp.Symbol(lhs))} &= {sp.latex(rhs)} \\\\"

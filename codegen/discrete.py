@@ -97,9 +97,6 @@ class DiscreteSystem:
     reset: tuple[tuple[sp.Symbol, sp.Expr], ...]
     continuous: ContinuousLaw = field(repr=False)
 
-    def next_symbol(self, state: str) -> sp.Symbol:
-        return sp.Symbol(f"{state}_next", real=True)
-
     # -- numeric evaluation (used by tests and the derive printout, not by generated code) --
     def coefficient_values(self, param_values: Mapping[str, float]) -> dict[str, float]:
         env: dict[sp.Symbol, float] = {sp.Symbol(k, real=True): v for k, v in param_values.items()}
@@ -138,6 +135,15 @@ def _compile(assignments, known: Mapping[str, float]) -> Callable[..., dict[str,
         return env
 
     return run
+
+
+def selected_symbols(expr: sp.Basic) -> set[str] | None:
+    """The names an update only picks from (one symbol, or a Piecewise whose every branch is
+    a symbol: a last-value register), or None when it computes anything."""
+    values = [e for e, _ in expr.args] if isinstance(expr, sp.Piecewise) else [expr]
+    if not all(isinstance(v, sp.Symbol) for v in values):
+        return None
+    return {v.name for v in values}
 
 
 def _is_param_only(expr: sp.Basic, params: set[sp.Symbol]) -> bool:

@@ -49,7 +49,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import sympy as sp
 
-from codegen.discrete import DiscreteSystem
+from codegen.discrete import DiscreteSystem, selected_symbols
 
 INT32_MAX = 2**31 - 1
 INT32_MIN = -(2**31)
@@ -762,12 +762,8 @@ class _Lowering:
 def _copied_input(expr: sp.Basic | None, state: str, input_frac: Mapping[str, int]) -> str | None:
     """The one input a state copies, if its update only selects between itself and that input
     (a last-value or anchor register), else None."""
-    if expr is None:
-        return None
-    values = [e for e, _ in expr.args] if isinstance(expr, sp.Piecewise) else [expr]
-    if not all(isinstance(v, sp.Symbol) for v in values):
-        return None
-    sources = {v.name for v in values} - {state}
+    names = selected_symbols(expr) if expr is not None else None
+    sources = (names or set()) - {state}
     if len(sources) == 1 and next(iter(sources)) in input_frac:
         return next(iter(sources))
     return None

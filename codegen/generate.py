@@ -60,7 +60,6 @@ FIXED_TEMPLATES = (
     ("README.md.j2", "README.md", "drop"),
 )
 TEMPLATES = {"float32": FLOAT_TEMPLATES, "float64": FLOAT_TEMPLATES, "fixed": FIXED_TEMPLATES}
-LIBRARY_SOURCES = ("{name}.c",)  # what a firmware project compiles
 SELFTEST_SOURCES = ("asmcgen_selftest.c",)
 
 
@@ -87,7 +86,11 @@ def drop_context(params: Params, numeric: str = "float32",
                  controllers: Sequence[str] = CONTROLLERS, schedule: bool = False,
                  cost: Sequence[Mapping[str, str]] | None = None) -> dict[str, Any]:
     ctx = _controllers_context(params, numeric, controllers)
-    ctx["cost"] = [dict(r) for r in (cost or ()) if r["numeric"] == numeric
+    ctx["cost"] = [{"core": r["core"], "opt": r["opt"], "controller": r["controller"],
+                    "mean": r["instr. mean"], "worst": r["instr. worst"], "rom": r["ROM (B)"],
+                    "ram": r["RAM (B)"], "clock": r["clock"], "load": r["CPU load"],
+                    "stack": r["stack static / measured (B)"].split(" / ")[-1]}
+                   for r in (cost or ()) if r["numeric"] == numeric
                    and r["controller"] in controllers]
     if schedule:
         ctx["schedule"] = _schedule_context(params, numeric, ctx)
@@ -345,8 +348,11 @@ def write_drop(files: dict[str, str], out: Path) -> None:
             shutil.rmtree(old, ignore_errors=True)
 
 
+# The cost table `asmcgen bench --cost-md` writes (firmware_sim.bench.cost_markdown) and
+# `asmcgen generate --cost` reads back: its columns and the line that names the parameters.
 COST_COLUMNS = ("core", "numeric", "opt", "controller", "instr. mean", "instr. worst",
                 "ROM (B)", "RAM (B)", "stack static / measured (B)", "clock", "CPU load")
+COST_SHA_PREFIX = "Parameters sha256 "
 
 
 def read_cost_table(path: Path, params: Params) -> list[dict[str, str]]:
@@ -356,10 +362,10 @@ def read_cost_table(path: Path, params: Params) -> list[dict[str, str]]:
     except OSError as exc:
         raise GenerateError(f"{path}: cannot read the cost table: {exc.strerror}") from None
     sha = next((line.split()[-1] for line in text.splitlines()
-                if line.startswith("Parameters sha256 ")), None)
+                if line.startswith(COST_SHA_PREFIX)), None)
     if sha is None:
         raise GenerateError(f"{path}: not a cost table of `asmcgen bench --cost-md` "
-                            "(no 'Parameters sha256' line)")
+                            f"(no '{COST_SHA_PREFIX.strip()}' line)")
     if sha != params.sha256():
         raise GenerateError(f"{path}: measured for other parameters (sha256 {sha[:12]}..., these "
                             f"are {params.sha256()[:12]}...): run `asmcgen bench --cost-md {path}` "

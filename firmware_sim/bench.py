@@ -12,11 +12,11 @@ in C.
 """
 from __future__ import annotations
 
-import tempfile
 import time
 from pathlib import Path
 from typing import Any, Sequence
 
+from codegen.generate import COST_COLUMNS, COST_SHA_PREFIX
 from codegen.params import Params
 
 CONTROLLERS = ("pid", "smc", "asmc_dob")
@@ -108,7 +108,7 @@ def cost_markdown(rows: list[dict[str, Any]], sample_time_s: float, params_sha25
     lines = [
         "# Cost on target (measured by `asmcgen bench`)",
         "",
-        f"Parameters sha256 {params_sha256}",
+        f"{COST_SHA_PREFIX}{params_sha256}",
         "",
         "Instructions per `step` counted on an emulated core (Unicorn) over the golden vectors;",
         "ROM is .text + .rodata of the controller's object, RAM .data + .bss + the state struct;",
@@ -116,8 +116,8 @@ def cost_markdown(rows: list[dict[str, Any]], sample_time_s: float, params_sha25
         "sample time for the stated clock, from the worst case. Built with Debian's",
         "arm-none-eabi-gcc, `-ffp-contract=off`, the drop's warning flags.",
         "",
-        "| core | numeric | opt | controller | instr. mean | instr. worst | ROM (B) | RAM (B) | stack static / measured (B) | clock | CPU load |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| " + " | ".join(COST_COLUMNS) + " |",
+        "|" + "---|" * len(COST_COLUMNS),
     ]
     for r in rows:
         lines.append(
@@ -149,11 +149,3 @@ def generate_drops(params: Params, work: Path) -> dict[str, Path]:
         write_drop(render_drop(drop_context(params, numeric)), d)
         drops[numeric] = d
     return drops
-
-
-def run_bench(params: Params, work: Path | None = None) -> dict[str, Any]:
-    with tempfile.TemporaryDirectory(prefix="asmcgen-bench-") as tmp:
-        base = Path(work or tmp)
-        drops = generate_drops(params, base)
-        rows = target_costs(params, drops, base)
-    return {"targets": rows, "host": host_throughput(params)}
