@@ -56,6 +56,7 @@ class FixedModel:
         self.ready = False
         self.params = {p["name"]: p["raw"] for p in prog.params}
         self.near_switch = False  # the last step had a switching quantity within its bound
+        self._inputs = {i["name"]: i for i in prog.inputs}
 
     def _eval(self, nodes: list[Node], raw_inputs: Mapping[str, int]) -> tuple[dict, int]:
         v: dict[str, object] = {}
@@ -67,7 +68,7 @@ class FixedModel:
             if op == "param":
                 v[n.id] = n.raw
             elif op == "input":
-                i = next(i for i in self.prog.inputs if i["name"] == n.name)
+                i = self._inputs[n.name]
                 x = raw_inputs[n.name]
                 c = min(max(x, i["lo_raw"]), i["hi_raw"])
                 if c != x:
