@@ -10,6 +10,8 @@ from __future__ import annotations
 import re
 from typing import Any, Mapping
 
+from functools import lru_cache
+
 import sympy as sp
 
 from codegen.discrete import DiscreteSystem, selected_symbols
@@ -57,6 +59,7 @@ def unit_of(expr: sp.Expr, units: Mapping[str, sp.Expr]) -> sp.Expr:
     raise ValueError(f"cannot find the unit of {expr}")
 
 
+@lru_cache(maxsize=512)
 def _unit_text(u: sp.Expr) -> str:
     u = sp.powsimp(sp.simplify(u))
     if u == 1:

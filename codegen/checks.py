@@ -62,6 +62,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 import sympy as sp
+from sympy.printing.numpy import NumPyPrinter
 
 from codegen import controllers as registry
 from codegen.controllers import ControllerError, common
@@ -256,13 +257,37 @@ def _analysis(system: DiscreteSystem) -> _Analysis:
                           frozenset(x.name for x in e.free_symbols)))
     loop = _closed_loop(law, nxt, expand, params, fn)
     coefficient_index = fn([e for _, e in coefficients]) if coefficients else None
-    return_value = _Analysis(args, sp.lambdify(arg_syms, exprs, "numpy", docstring_limit=0),
+    return_value = _Analysis(args, _numeric(args, exprs),
                              tuple(blocks), loop, coefficient_index, tuple(constants),
                              tuple(p.name for p in law.params))
     if len(_ANALYSES) >= 128:  # as many as derive_control keeps systems, and some
         _ANALYSES.clear()
     _ANALYSES[id(system)] = (system, return_value)
     return return_value
+
+
+@lru_cache(maxsize=512)
+def _lambdified(expr) -> tuple[tuple[str, ...], Callable]:
+    """One expression (or matrix) as a numpy function of its symbols, by name (printed once:
+    the prefilter's poles and matrices are the same in every law)."""
+    names = tuple(sorted(s.name for s in expr.free_symbols))
+    # numpy's printer and numpy itself as the namespace: the code names numpy.sqrt etc.,
+    # and "from numpy import *" (lambdify's "numpy") would load all of numpy's submodules
+    return names, sp.lambdify([_real(n) for n in names], expr, [{"numpy": np}],
+                              printer=NumPyPrinter({"fully_qualified_modules": True}),
+                              docstring_limit=0)
+
+
+def _numeric(args: tuple[str, ...], exprs: list) -> Callable:
+    """values (in the order of ``args``) -> every expression of ``exprs``, evaluated."""
+    parts = [_lambdified(sp.ImmutableMatrix(e) if isinstance(e, sp.MatrixBase)
+                         else sp.Tuple(*e) if isinstance(e, list) else e) for e in exprs]
+
+    def fn(*values):
+        env = dict(zip(args, values))
+        return [f(*[env[n] for n in names]) for names, f in parts]
+
+    return fn
 
 
 def _closed_loop(law: ContinuousLaw, nxt, expand, params: set[sp.Symbol], fn) -> _Loop | None:

@@ -19,13 +19,18 @@ from codegen.params import Params
 
 
 def continuous_law(name: str, trim: bool = False) -> ContinuousLaw:
-    c = controllers.get(name)
+    return _law(controllers.get(name), bool(trim))
+
+
+@lru_cache(maxsize=64)
+def _law(c, trim: bool) -> ContinuousLaw:
+    """The law of controller object ``c`` (immutable: assembled once per process)."""
     return common.assemble(c.name, c.doc, c.law(), trim)
 
 
 @lru_cache(maxsize=64)
 def _derive(c, method: str, sample_time_s: float, trim: bool) -> DiscreteSystem:
-    law = common.assemble(c.name, c.doc, c.law(), trim)
+    law = _law(c, trim)
     try:
         return discretise(law, method, sample_time_s, common.Ts)
     except ValueError as exc:
@@ -51,9 +56,16 @@ def _plant_derivation():
     return derive_plant()  # pure: the same expressions every time
 
 
+_PLANT_VALUES: dict[str, dict[str, float]] = {}
+
+
 def plant_values(params: Params) -> dict[str, float]:
-    """The controller's nominal model: the SymPy plant derivation at the file's values."""
-    return _plant_derivation().numeric(params)
+    """The controller's nominal model: the SymPy plant derivation at the file's values (kept
+    per parameter hash: every stage of a drop asks for it)."""
+    key = params.sha256()
+    if key not in _PLANT_VALUES:
+        _PLANT_VALUES[key] = _plant_derivation().numeric(params)
+    return dict(_PLANT_VALUES[key])
 
 
 def common_values(params: Params, plant: dict[str, float] | None = None) -> dict[str, float]:

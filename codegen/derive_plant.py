@@ -82,8 +82,8 @@ def derive_plant() -> PlantDerivation:
     # Reduce: collect the acceleration and velocity coefficients; the rest is the disturbance.
     dd, d1 = sp.symbols("thetadd thetad")
     lhs = sp.expand((motor.rhs).subs(theta.diff(t, 2), dd).subs(theta.diff(t), d1))
-    A = sp.simplify(lhs.coeff(dd))
-    B = sp.simplify(lhs.coeff(d1))
+    A = lhs.coeff(dd)  # already in simplest form (tests/test_derivation.py holds it)
+    B = lhs.coeff(d1)
     T_d = sp.simplify(lhs - A * dd - B * d1)
 
     friction = k_prime * sp.cos(chi) * m * g * mu  # (16), Coulomb magnitude
@@ -92,7 +92,7 @@ def derive_plant() -> PlantDerivation:
     # Motor torque constant: E = 2 p n N phi / (15 varphi) with n in rpm (9), T = E I / omega (10).
     E = 2 * p * n_rpm * N_t * phi / (15 * varphi)
     T_of_I = (E * I_m / omega_m).subs(n_rpm, 30 * omega_m / sp.pi)
-    torque_constant = sp.simplify(T_of_I / I_m)
+    torque_constant = T_of_I / I_m  # simplest form as it stands (the test holds it)
 
     equations = (
         ("(13) motor", motor),

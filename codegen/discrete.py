@@ -29,11 +29,13 @@ shared with ``sympy.cse``.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from typing import Callable, Mapping
 
 import sympy as sp
+from sympy.printing.pycode import PythonCodePrinter
 
 METHODS = ("euler", "tustin")
 
@@ -100,13 +102,13 @@ class DiscreteSystem:
 
     # -- numeric evaluation (used by tests and the derive printout, not by generated code) --
     def coefficient_values(self, param_values: Mapping[str, float]) -> dict[str, float]:
-        env: dict[sp.Symbol, float] = {sp.Symbol(k, real=True): v for k, v in param_values.items()}
-        out: dict[str, float] = {}
-        for sym, expr in self.coefficients:
-            val = float(expr.subs(env))
-            env[sym] = val
-            out[sym.name] = val
-        return out
+        env = self._coefficient_run(param_values, {})
+        return {sym.name: float(env[sym.name]) for sym, _ in self.coefficients}
+
+    @cached_property
+    def _coefficient_run(self) -> Callable[..., dict[str, float]]:
+        """The coefficients as one Python function of the parameter values (printed once)."""
+        return _compile(self.coefficients, {})
 
     def evaluator(self, param_values: Mapping[str, float]) -> Callable[..., dict[str, float]]:
         """A float64 function (inputs, state) -> outputs, flags and next states, by name."""
@@ -119,23 +121,36 @@ class DiscreteSystem:
         return lambda inputs: {n: float(v) for n, v in run(inputs, {}).items() if n in names}
 
 
+class _LocalsPrinter(PythonCodePrinter):
+    """Python source of an expression whose symbols are the locals ``names`` gives them."""
+
+    def __init__(self, names: Mapping[str, str]):
+        super().__init__({"fully_qualified_modules": True})
+        self._names = names
+
+    def _print_Symbol(self, expr: sp.Symbol) -> str:
+        return self._names[expr.name]
+
+
 def _compile(assignments, known: Mapping[str, float]) -> Callable[..., dict[str, float]]:
-    """Ordered assignments as Python functions of the names not in ``known``."""
-    funcs = []
+    """Ordered assignments as one Python function of the names not in ``known`` (printed
+    once, the constants read at run time rather than substituted into the expressions)."""
+    names: dict[str, str] = {}
     for sym, expr in assignments:
-        free = sorted(expr.free_symbols, key=lambda s: s.name)
-        consts = {s: known[s.name] for s in free if s.name in known}
-        args = [s for s in free if s.name not in known]
-        fn = sp.lambdify(args, expr.subs(consts), "math")
-        funcs.append((sym.name, [a.name for a in args], fn))
-
-    def run(inputs: Mapping[str, float], state: Mapping[str, float]) -> dict[str, float]:
-        env = {**inputs, **state}
-        for name, args, fn in funcs:
-            env[name] = fn(*(env[a] for a in args))
-        return env
-
-    return run
+        for s in sorted(expr.free_symbols, key=lambda s: s.name):
+            names.setdefault(s.name, f"_{len(names)}")
+        names.setdefault(sym.name, f"_{len(names)}")
+    assigned = [sym.name for sym, _ in assignments]
+    reads = [n for n in names if n not in assigned]
+    printer = _LocalsPrinter(names)
+    lines = ["def run(inputs, state):", "    env = {**inputs, **state}"]
+    lines += [f"    {names[n]} = {'known' if n in known else 'env'}[{n!r}]" for n in reads]
+    for sym, expr in assignments:
+        lines.append(f"    {names[sym.name]} = env[{sym.name!r}] = {printer.doprint(expr)}")
+    lines.append("    return env")
+    scope = {"math": math, "known": dict(known)}
+    exec(compile("\n".join(lines), "<discrete step>", "exec"), scope)  # noqa: S102
+    return scope["run"]
 
 
 def selected_symbols(expr: sp.Basic) -> set[str] | None:
@@ -160,7 +175,7 @@ class _Hoister:
         self.order: list[tuple[sp.Symbol, sp.Expr]] = []
 
     def coefficient(self, expr: sp.Expr) -> sp.Expr:
-        expr = sp.nsimplify(expr) if expr.is_Float else sp.factor_terms(sp.together(expr))
+        expr = _canonical(expr)
         if expr.is_Symbol or expr.is_Number:
             return expr
         if expr.could_extract_minus_sign():
@@ -215,7 +230,7 @@ class _Hoister:
             return expr.func(*[self(a) for a in expr.args])
         if isinstance(expr, sp.Pow) and _is_param_only(expr.base, self.params):
             return self.coefficient(expr)
-        return expr.func(*[self(a) for a in expr.args])
+        return rebuilt(expr, [self(a) for a in expr.args])
 
     def _scaled(self, coeff: sp.Expr, rest: sp.Expr) -> sp.Expr:
         inner = self(rest) if rest != 1 else sp.S.One
@@ -223,6 +238,34 @@ class _Hoister:
             return sp.S.Zero
         c = self.coefficient(coeff) if coeff.free_symbols else sp.nsimplify(coeff)
         return c * inner
+
+
+@lru_cache(maxsize=4096)
+def _canonical(expr: sp.Expr) -> sp.Expr:
+    """The form a coefficient is kept in (the same parameter products recur in every law)."""
+    return sp.nsimplify(expr) if expr.is_Float else sp.factor_terms(sp.together(expr))
+
+
+def rebuilt(expr: sp.Basic, args) -> sp.Basic:
+    """``expr`` with new ``args``: itself when none changed; a Min or Max without the search
+    for arguments that dominate each other (SymPy's ``_find_localzeros``, a pairwise symbolic
+    comparison that costs tens of milliseconds per node and finds nothing among the signals
+    and parameters of a law, whose orders no assumption decides), the rest evaluated."""
+    args = list(args)
+    if all(a is b for a, b in zip(args, expr.args)):
+        return expr
+    if isinstance(expr, (sp.Min, sp.Max)):
+        return expr.func(*args, evaluate=False)
+    return expr.func(*args)
+
+
+def substituted(expr: sp.Basic, rule: Mapping[sp.Basic, sp.Basic]) -> sp.Basic:
+    """``expr.xreplace(rule)``, rebuilt with :func:`rebuilt`."""
+    if expr in rule:
+        return rule[expr]
+    if not expr.args:
+        return expr
+    return rebuilt(expr, [substituted(a, rule) for a in expr.args])
 
 
 def _split_params(term: sp.Expr, params: set[sp.Symbol]) -> tuple[sp.Expr, sp.Expr]:
@@ -292,19 +335,25 @@ def _next_states(law: ContinuousLaw, Ts: sp.Symbol, method: str) -> tuple[tuple[
         members = block.members
         syms = [sp.Symbol(s.signal.name, real=True) for s in members]
         if method == "tustin" and block.linear_block:
-            new = [sp.Symbol(f"{x.name}__new", real=True) for x in syms]
-            eqs = [
-                n - x - Ts / 2 * (s.derivative + s.derivative.subs(dict(zip(syms, new)),
-                                                                 simultaneous=True))
-                for n, x, s in zip(new, syms, members)
-            ]
-            sol = sp.solve(eqs, new, dict=True)[0]
-            for n, s in zip(new, members):
-                nxt[s.signal.name] = sp.expand(sol[n])
+            for s, value in zip(members, _tustin(tuple(syms), tuple(s.derivative for s in members),
+                                                 Ts)):
+                nxt[s.signal.name] = value
         else:
             for s, x in zip(members, syms):
                 nxt[s.signal.name] = x + Ts * s.derivative
     return tuple(nxt.items())
+
+
+@lru_cache(maxsize=64)
+def _tustin(syms: tuple[sp.Symbol, ...], derivatives: tuple[sp.Expr, ...],
+            Ts: sp.Symbol) -> tuple[sp.Expr, ...]:
+    """Next values of a linear block by the trapezoidal rule (the prefilter is the same block
+    in every law: solved once)."""
+    new = [sp.Symbol(f"{x.name}__new", real=True) for x in syms]
+    eqs = [n - x - Ts / 2 * (d + d.subs(dict(zip(syms, new)), simultaneous=True))
+           for n, x, d in zip(new, syms, derivatives)]
+    sol = sp.solve(eqs, new, dict=True)[0]
+    return tuple(sp.expand(sol[n]) for n in new)
 
 
 def discretise(law: ContinuousLaw, method: str, sample_time_s: float,
@@ -325,7 +374,9 @@ def discretise(law: ContinuousLaw, method: str, sample_time_s: float,
         x = sp.Symbol(s.signal.name, real=True)
         value = raw_next[s.signal.name]
         if s.clamp is not None:
-            value = sp.Min(sp.Max(value, s.clamp[0]), s.clamp[1])
+            # unevaluated, as in rebuilt(): nothing of a law's clamp dominates another part
+            value = sp.Min(sp.Max(value, s.clamp[0], evaluate=False), s.clamp[1],
+                           evaluate=False)
         if s.freeze is not sp.false:
             value = sp.Piecewise((x, s.freeze), (value, True))
         named.append((sp.Symbol(f"{s.signal.name}_next", real=True), value))
@@ -335,7 +386,7 @@ def discretise(law: ContinuousLaw, method: str, sample_time_s: float,
 
     def expand_all(e: sp.Basic) -> sp.Basic:
         for _ in range(len(inter) + 1):
-            e2 = e.xreplace(inter)
+            e2 = substituted(e, inter)
             if e2 == e:
                 return e
             e = e2

@@ -38,6 +38,7 @@ from codegen.evidence import Evidence
 from codegen.params import Params
 
 SWITCH_MARGIN_ULPS = 64.0
+_CHECKS: dict[tuple, tuple[DiscreteSystem, "AmbiguityCheck"]] = {}
 INPUT_ORDER = ("theta", "omega", "force_ref", "force")  # the input struct's field order
 
 
@@ -66,10 +67,12 @@ def _magnitude(expr: sp.Basic) -> sp.Expr:
         return sp.S.One
     if isinstance(expr, sp.Abs):
         return _magnitude(expr.args[0])
+    # Max unevaluated: it is only ever evaluated at numbers, where dropping a dominated
+    # argument (SymPy's costly search for them) changes nothing
     if isinstance(expr, (sp.Min, sp.Max)):
-        return sp.Max(*[_magnitude(a) for a in expr.args])
+        return sp.Max(*[_magnitude(a) for a in expr.args], evaluate=False)
     if isinstance(expr, sp.Piecewise):
-        return sp.Max(*[_magnitude(e) for e, _ in expr.args])
+        return sp.Max(*[_magnitude(e) for e, _ in expr.args], evaluate=False)
     if isinstance(expr, sp.Pow) and expr.exp.is_Integer and expr.exp > 0:
         return _magnitude(expr.base) ** expr.exp
     if isinstance(expr, sp.logic.boolalg.Boolean):
@@ -91,6 +94,18 @@ def _switches(system: DiscreteSystem) -> list[sp.Expr]:
         if f not in unique:
             unique.append(f)
     return unique
+
+
+def ambiguity_check(system: DiscreteSystem, values: dict[str, float]) -> "AmbiguityCheck":
+    """The :class:`AmbiguityCheck` of a system at these values (kept: the golden and the
+    guard cases of a drop ask for the same one)."""
+    key = (id(system), tuple(sorted(values.items())))
+    hit = _CHECKS.get(key)
+    if hit is None or hit[0] is not system:
+        if len(_CHECKS) >= 64:
+            _CHECKS.clear()
+        hit = _CHECKS[key] = (system, AmbiguityCheck(system, values))
+    return hit[1]
 
 
 class AmbiguityCheck:
@@ -164,7 +179,7 @@ def golden_cases(params: Params, name: str, unit_roundoff: float, evidence: Evid
     """Cases for one controller, and how many candidates were left out as ambiguous for a type
     of this unit roundoff (the back end's). ``evidence`` runs the reference in the loop."""
     system = system_for(params, name)
-    check = AmbiguityCheck(system, param_values(name, params))
+    check = ambiguity_check(system, param_values(name, params))
     limit = SWITCH_MARGIN_ULPS * unit_roundoff
     states = [s.name for s in system.states]
     recorded = evidence.loop_samples(params, "paper-step", name)
@@ -251,7 +266,7 @@ def guard_cases(params: Params, name: str, unit_roundoff: float, to_type, extrem
     from codegen.backends.inputs import input_ranges
 
     system = system_for(params, name)
-    check = AmbiguityCheck(system, param_values(name, params))
+    check = ambiguity_check(system, param_values(name, params))
     limit = SWITCH_MARGIN_ULPS * unit_roundoff
     ranges = input_ranges(params)
     states = [s.name for s in system.states]

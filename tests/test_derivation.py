@@ -37,6 +37,9 @@ def test_reduced_model_against_hand_values(params):
     F, f = sp.symbols("F_pn f", real=True)
     b = sp.Symbol("b", positive=True)
     assert sp.simplify(d.T_d - b / (2 * sp.pi) * (F + f)) == 0
+    # A, B and K_t are kept as the reduction gives them: already SymPy's simplest form
+    for e in (d.A, d.B, d.torque_constant):
+        assert sp.srepr(sp.simplify(e)) == sp.srepr(e)
 
 
 def test_hand_written_axis_matches_derivation(params):

@@ -1,12 +1,13 @@
-"""The fixed-point design of one controller from a parameter file: the simulated envelope, the
-integer program (cached per parameter hash), the smallest meaningful increments of the
-accumulating states, and the format table.
+"""The fixed-point design of one controller from a parameter file: the integer program (cached
+per parameter hash), the smallest meaningful increments of the accumulating states, the format
+table, and the simulated envelope.
 
-The envelope is that of every state and named intermediate over the simulated scenarios.
-The range analysis is checked against it (and takes it for the integrators, which no range
-argument bounds on their own). The reference controller closes the loop (the caller's
-``Evidence``: codegen has no plant); the SymPy step is evaluated on the recorded inputs and
-states to get the named intermediates.
+The ranges come from the law's structure (``ranges``), not from simulation, so the design
+costs the same at any sample rate. The simulated envelope (every state and named
+intermediate over the simulated scenarios, the reference closing the loop through the
+caller's ``Evidence``: codegen has no plant) is run only for a state no structural bound covers
+(a law from outside the package with neither a clamp nor an integration band); the tests hold
+the analysed ranges against it.
 """
 from __future__ import annotations
 
@@ -58,7 +59,7 @@ def fixed_program(params: Params, name: str, evidence: Evidence) -> FixedProgram
     if key not in _CACHE:
         system = system_for(params, name)
         _CACHE[key] = build_program(system, param_values(name, params), input_ranges(params),
-                                    simulated_envelope(params, name, evidence),
+                                    lambda: simulated_envelope(params, name, evidence),
                                     params["fixed.margin_pct"] / 100.0)
     return _CACHE[key]
 

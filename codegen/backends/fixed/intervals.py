@@ -25,6 +25,7 @@ class Interval:
 
     def __mul__(self, o: "Interval") -> "Interval":
         p = [self.lo * o.lo, self.lo * o.hi, self.hi * o.lo, self.hi * o.hi]
+        p = [0.0 if v != v else v for v in p]  # 0 * inf: 0 (an unbounded factor times zero)
         return Interval(min(p), max(p))
 
     def hull(self, o: "Interval") -> "Interval":

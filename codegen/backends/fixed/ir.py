@@ -67,7 +67,7 @@ class FixedProgram:
     name: str
     margin: float
     inputs: list[dict[str, Any]]  # name, frac, lo_raw, hi_raw, range
-    states: list[dict[str, Any]]  # name, frac, range, source, envelope
+    states: list[dict[str, Any]]  # name, frac, range, source, copies
     params: list[dict[str, Any]]  # name (field), param, frac, raw, value, error
     step: list[Node]
     reset: list[Node]

@@ -1,11 +1,10 @@
 """The integer program of one controller from its discrete system: the states' formats, the
-step and the reset lowered, the parameter fields named, the result checked against the
-simulated envelope; and the check that accumulating states resolve their smallest
+step and the reset lowered, the parameter fields named; and the check that accumulating states resolve their smallest
 meaningful increment.
 """
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import sympy as sp
 
@@ -29,8 +28,12 @@ def _copied_input(expr: sp.Basic | None, state: str, input_frac: Mapping[str, in
 
 
 def build_program(system: DiscreteSystem, values: Mapping[str, float],
-                  input_ranges: Mapping[str, Interval], envelope: Mapping[str, Interval],
+                  input_ranges: Mapping[str, Interval],
+                  envelope: Mapping[str, Interval] | Callable[[], Mapping[str, Interval]] | None,
                   margin: float) -> FixedProgram:
+    """The program of ``system`` at the parameter ``values``. ``envelope``: the simulated
+    envelope (or a function giving it) for a state the range analysis cannot bound from the
+    law's structure (``ranges.state_ranges``); None: such a state is an error."""
     coeffs = system.coefficient_values(values)
     known = {**values, **coeffs}
     ranges = state_ranges(system, values, input_ranges, envelope)
@@ -73,7 +76,7 @@ def build_program(system: DiscreteSystem, values: Mapping[str, float],
             if copied is not None:  # it only ever holds an input's value: the input's format
                 frac = input_frac[copied]
             states.append({"name": s.name, "unit": s.unit, "doc": s.doc, "frac": frac, "range": iv,
-                           "source": source, "envelope": envelope[s.name], "copies": copied})
+                           "source": source, "copies": copied})
         state_frac = {s["name"]: s["frac"] for s in states}
 
         low = start("t")
@@ -150,23 +153,8 @@ def build_program(system: DiscreteSystem, values: Mapping[str, float],
         prog.outputs.append({"name": o["name"], "node": o["node"], "frac": node.frac,
                              "unit": sig.unit, "doc": sig.doc, "range": node.iv,
                              "error": node.err})
-    _check_envelope(prog, envelope)
     prog.explain = explain_rows(prog)
     return prog
-
-
-def _check_envelope(prog: FixedProgram, envelope: Mapping[str, Interval]) -> None:
-    """Every simulated state and output lies inside its analysed range."""
-    for s in prog.states:
-        e = envelope[s["name"]]
-        if not s["range"].contains(e.lo, e.hi):
-            raise ValueError(f"{prog.name}: state {s['name']}: simulated [{e.lo:g}, {e.hi:g}] "
-                             f"outside the analysed range [{s['range'].lo:g}, {s['range'].hi:g}]")
-    for o in prog.outputs:
-        e = envelope.get(f"y_{o['name']}")
-        if e is not None and not o["range"].contains(e.lo, e.hi):
-            raise ValueError(f"{prog.name}: output {o['name']}: simulated [{e.lo:g}, {e.hi:g}] "
-                             f"outside the analysed range [{o['range'].lo:g}, {o['range'].hi:g}]")
 
 
 def check_increments(prog: FixedProgram, increments: Mapping[str, float],
