@@ -353,6 +353,12 @@ def _bench(args: argparse.Namespace) -> int:
         print()
         for k, v in host.items():
             print(f"{k:<34}{v:>14.1f}")
+        doc["generate"] = {label: bench.generate_time(numeric, overrides)
+                           for label, numeric, overrides in bench.GENERATE_CASES[:4]}
+        print("\nasmcgen generate, cold (new process), all controllers: wall / CPU (s)")
+        for label, r in doc["generate"].items():
+            print(f"  {label:<32}{r['wall_s']:>8.2f}{r['cpu_s']:>8.2f}"
+                  + ("" if r["ok"] else f"  failed: {r['last']}"))
     if args.json:
         atomic_write(Path(args.json), (json.dumps(doc, indent=2) + "\n").encode())
         print(f"json: {args.json}")

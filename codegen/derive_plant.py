@@ -9,7 +9,7 @@ with A, B and T_d as expressions of the component parameters (paper-notes, "Plan
 """
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 from dataclasses import dataclass
 
@@ -35,10 +35,16 @@ class PlantDerivation:
     component_equations: tuple[tuple[str, sp.Eq], ...]
     A: sp.Expr  # kg*m^2
     B: sp.Expr  # N*m*s/rad
-    T_d: sp.Expr  # N*m, in terms of F_pn and f
+    disturbance: sp.Expr  # N*m: T_d as the reduction leaves it (see T_d)
     friction: sp.Expr  # N, eq. (16)
     screw_inertia: sp.Expr  # kg*m^2, solid cylinder
     torque_constant: sp.Expr  # N*m/A, from (9)-(11)
+
+    @cached_property
+    def T_d(self) -> sp.Expr:
+        """N*m, in terms of F_pn and f, simplified (on first use: only the derivation's
+        print-out and the C loop's plant need it, not a drop)."""
+        return sp.simplify(self.disturbance)
 
     def substitutions(self, params: Params) -> dict[sp.Symbol, float]:
         """Numeric values of the component symbols, SI units, from a parameter file."""
@@ -84,7 +90,7 @@ def derive_plant() -> PlantDerivation:
     lhs = sp.expand((motor.rhs).subs(theta.diff(t, 2), dd).subs(theta.diff(t), d1))
     A = lhs.coeff(dd)  # already in simplest form (tests/test_derivation.py holds it)
     B = lhs.coeff(d1)
-    T_d = sp.simplify(lhs - A * dd - B * d1)
+    T_d = lhs - A * dd - B * d1
 
     friction = k_prime * sp.cos(chi) * m * g * mu  # (16), Coulomb magnitude
     screw_inertia = sp.pi * rho * l_s * d_s**4 / 32

@@ -247,14 +247,15 @@ def _canonical(expr: sp.Expr) -> sp.Expr:
 
 
 def rebuilt(expr: sp.Basic, args) -> sp.Basic:
-    """``expr`` with new ``args``: itself when none changed; a Min or Max without the search
-    for arguments that dominate each other (SymPy's ``_find_localzeros``, a pairwise symbolic
-    comparison that costs tens of milliseconds per node and finds nothing among the signals
-    and parameters of a law, whose orders no assumption decides), the rest evaluated."""
+    """``expr`` with new ``args``: itself when none changed; a Min, Max or comparison without
+    SymPy's attempt to decide it (``_find_localzeros``, ``is_ge``: symbolic comparisons
+    through the assumptions that cost milliseconds per node and decide nothing among the
+    signals and parameters of a law, real symbols whose order no assumption fixes), the rest
+    evaluated."""
     args = list(args)
     if all(a is b for a, b in zip(args, expr.args)):
         return expr
-    if isinstance(expr, (sp.Min, sp.Max)):
+    if isinstance(expr, (sp.Min, sp.Max, sp.core.relational.Relational)):
         return expr.func(*args, evaluate=False)
     return expr.func(*args)
 

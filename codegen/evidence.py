@@ -2,10 +2,12 @@
 
 Two products of a drop rest on runs of the controller in the loop with the simulated axis:
 
-- the golden vectors: samples of the ``paper-step`` loop, stepped once by the reference
-  controller (float drops) or by the bit-exact model of the integer program (fixed drops);
+- the golden vectors: samples (inputs, state) of the reference controller in the
+  ``paper-step`` loop, each stepped once by the reference (float drops) or, rounded to the
+  program's formats, by the bit-exact model of the integer program (fixed drops);
 - the fixed-point envelope: the range of every state and named intermediate over simulated
-  scenarios, which the range analysis takes for the integrators and is checked against.
+  scenarios, which the tests hold the range analysis against, and which the analysis takes
+  only for a state the law's structure does not bound (a law from outside the package).
 
 The simulation lives in ``firmware_sim``, which uses codegen's outputs; codegen imports
 nothing from it. Whoever asks for a drop hands the generator an :class:`Evidence` (dependency
@@ -28,8 +30,8 @@ class Evidence(Protocol):
         object with the outputs as attributes and ``status``, ``get_state()``."""
 
     def fixed_loop_samples(self, params: Any, name: str, program: Any) -> Sequence[Sample]:
-        """(raw inputs, raw state before the step) of the bit-exact model of ``program`` in the
-        ``paper-step`` loop."""
+        """(raw inputs, raw state before the step) of the ``paper-step`` loop, in the formats
+        of ``program``."""
 
     def fixed_model(self, program: Any) -> Any:
         """The bit-exact model of ``program``: ``state``, ``ready``, ``step_raw(inputs)``."""

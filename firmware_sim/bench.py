@@ -17,6 +17,7 @@ in C.
 """
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 from typing import Any, Sequence
@@ -151,6 +152,46 @@ def host_throughput(params: Params, repeat: int = 3) -> dict[str, float]:
     }
     out["c_loop_speedup_vs_python"] = out["c_loop_steps_per_s"] / out["python_reference_steps_per_s"]
     return out
+
+
+# Cold generation cases: (label, numeric type, --set overrides). The first four are the
+# issue's table rows (``asmcgen bench`` prints them); benchmarks/generate_time.py runs all.
+GENERATE_CASES = (
+    ("float32", "float32", ()),
+    ("fixed", "fixed", ()),
+    ("fixed at 10 kHz", "fixed", ("controller.sample_time_s=1e-4",)),
+    ("fixed at 20 kHz", "fixed", ("controller.sample_time_s=5e-5",)),
+    ("float64", "float64", ()),
+    ("fixed at 100 kHz", "fixed", ("controller.sample_time_s=1e-5",)),
+)
+
+
+def generate_time(numeric: str, overrides: Sequence[str] = ()) -> dict[str, Any]:
+    """One cold ``asmcgen generate`` of every controller: a new Python process (nothing of the
+    derivation kept), a fresh output folder; its wall-clock and CPU (user + system) seconds,
+    and whether it succeeded (with its last line)."""
+    import resource
+    import subprocess
+    import sys
+    import tempfile
+
+    root = Path(__file__).resolve().parent.parent
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(root)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])}
+    with tempfile.TemporaryDirectory(prefix="asmcgen-gen-") as tmp:
+        cmd = [sys.executable, "-m", "asmcgen", "generate", "--numeric", numeric,
+               "--out", str(Path(tmp) / "drop")]
+        for o in overrides:
+            cmd += ["--set", o]
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        run = subprocess.run(cmd, cwd=tmp, env=env, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    lines = (run.stdout + run.stderr).strip().splitlines()
+    return {"wall_s": wall, "cpu_s": cpu, "ok": run.returncode == 0,
+            "last": lines[-1] if lines else ""}
 
 
 def table_text(rows: list[dict[str, Any]]) -> str:

@@ -6,15 +6,16 @@ A run lasts the scenario or ``LOOP_STEPS`` samples, whichever is shorter: all of
 paper step at the default 1 kHz, its first 1501 samples at a higher rate, so that the runs a
 drop needs cost the same at any sample rate (each golden case is one step from a recorded
 state: it needs states the loop reaches, not the whole response). A run is kept per
-parameter hash, scenario and controller (the float and guard cases share it; so do the fixed
-golden and guard cases)."""
+parameter hash, scenario and controller: the golden and guard cases of the float and the
+fixed drops share it."""
 from __future__ import annotations
 
 from dataclasses import replace
 
+from codegen import controllers
 from codegen.params import Params
 from firmware_sim.closed_loop import simulate
-from firmware_sim.fixed_model import FixedModel
+from firmware_sim.fixed_model import FixedModel, to_raw
 from firmware_sim.physics import axis_constants
 from firmware_sim.references import make_controller
 from firmware_sim.scenarios import build_scenario
@@ -33,17 +34,17 @@ class ClosedLoopEvidence:
     """``codegen.evidence.Evidence`` from simulations of the nominal axis."""
 
     def __init__(self):
-        self._runs: dict[tuple, tuple] = {}
-
-    def _kept(self, key: tuple, run, *keep):
-        """``run()``, once per key (``keep``: objects the key names by identity)."""
-        if key not in self._runs:
-            self._runs[key] = (run(), keep)
-        return self._runs[key][0]
+        self._runs: dict[tuple[str, str, str, int], list] = {}
+        self._raw: dict[tuple[str, str, int], tuple] = {}
 
     def loop_samples(self, params: Params, scenario: str, name: str):
-        return self._kept((params.sha256(), scenario, name, "reference"),
-                          lambda: self._loop_samples(params, scenario, name))
+        key = (params.sha256(), scenario, name, id(controllers.get(name)))
+        if key not in self._runs:
+            if len(self._runs) >= 64:
+                self._runs.clear()
+                self._raw.clear()
+            self._runs[key] = self._loop_samples(params, scenario, name)
+        return self._runs[key]
 
     def _loop_samples(self, params: Params, scenario: str, name: str):
         recorded: list[tuple[dict, dict]] = []
@@ -68,20 +69,20 @@ class ClosedLoopEvidence:
         return make_controller(name, params)
 
     def fixed_loop_samples(self, params: Params, name: str, program):
-        return self._kept((params.sha256(), name, id(program)),
-                          lambda: self._fixed_loop_samples(params, name, program), program)
-
-    def _fixed_loop_samples(self, params: Params, name: str, program):
-        recorded: list[tuple[dict, dict]] = []
-
-        class Recorder(FixedModel):
-            def step_raw(self, raw_inputs):
-                recorded.append((dict(raw_inputs), dict(self.state)))
-                return super().step_raw(raw_inputs)
-
-        simulate(params, _scenario(params, "paper-step"), name,
-                 make=lambda n, p: Recorder(program))
-        return recorded
+        """The reference's samples of the paper-step loop (``loop_samples``) as raw values
+        of ``program``: every input and state rounded to its field's format, as the step's
+        caller would convert them. The reference steps ten times faster than the bit-exact
+        model, and a golden case only needs a state the loop reaches; its expected values
+        are the model's (``codegen.vectors.fixed_golden_cases``)."""
+        key = (params.sha256(), name, id(program))
+        hit = self._raw.get(key)
+        if hit is None or hit[0] is not program:
+            ins = [(i["name"], i["frac"]) for i in program.inputs]
+            sts = [(s["name"], s["frac"]) for s in program.states]
+            hit = self._raw[key] = (program, [
+                ({k: to_raw(inputs[k], f) for k, f in ins}, {k: to_raw(state[k], f) for k, f in sts})
+                for inputs, state in self.loop_samples(params, "paper-step", name)])
+        return hit[1]
 
     def fixed_model(self, program):
         return FixedModel(program)

@@ -65,13 +65,90 @@ def test_range_sources(params):
     src = {s["name"]: s["source"] for s in prog.states}
     assert src["k"] == "clamp"
     assert src["pf_pos"] == src["pf_vel"] == src["pf_acc"] == src["z"] == "bounded-input bound"
-    assert src["ie"].startswith("simulated envelope")
+    assert src["ie"] == "integration band (|s| <= s_band)"
+    assert design.fixed_program(params, "pid", EVIDENCE).states[-1]["source"] == \
+        "integration band (|u_raw| <= torque_limit)"
     # the prefilter's bound covers every set-point in the declared range and every reset angle
     prog = design.fixed_program(params, "asmc_dob", EVIDENCE)
     r = {s["name"]: s["range"] for s in prog.states}
     assert r["pf_pos"].hi >= params["fixed.force_ref_max_n"] / axis_constants(params).force_per_rad_n
     assert r["pf_pos"].lo <= params["fixed.theta_min_rad"]
     assert r["pf_vel"].hi >= params["fixed.omega_max_rad_s"]
+
+
+def _adversarial_inputs(rng, ranges, jump, n):
+    """Inputs inside the declared ranges, each target held for a random 1..200 samples at a
+    random value or at one end of its range (long enough for an integrator to wind up, often
+    enough to reach the corners: a large error with the speed error opposing it); the angle
+    moves toward its target by half the encoder-jump limit per sample, so that the supervisor
+    does not hold everything."""
+    value, left, theta = {}, {k: 0 for k in ranges}, 0.0
+    for _ in range(n):
+        for k, iv in ranges.items():
+            if left[k] == 0:
+                u = rng.random()
+                value[k] = iv.lo if u < 0.3 else iv.hi if u < 0.6 else float(rng.uniform(iv.lo, iv.hi))
+                left[k] = int(rng.integers(1, 200))
+            left[k] -= 1
+        theta += min(max(value["theta"] - theta, -0.5 * jump), 0.5 * jump)
+        yield {**value, "theta": theta}
+
+
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_static_ranges_hold_for_any_input_sequence(params, name):
+    """The ranges come from the law's structure, so they must hold for any input sequence
+    inside the declared ranges, not only for the simulated scenarios: the float64 SymPy step
+    from a reset, driven by adversarial held inputs, never leaves them."""
+    from codegen.backends.inputs import input_ranges
+    from codegen.derive_control import param_values, system_for
+
+    prog = design.fixed_program(params, name, EVIDENCE)
+    box = {s["name"]: s["range"] for s in prog.states}
+    system = system_for(params, name)
+    values = param_values(name, params)
+    step, reset = system.evaluator(values), system.reset_evaluator(values)
+    ranges = input_ranges(params)
+    rng = np.random.default_rng(7)
+    inputs = _adversarial_inputs(rng, ranges, params["faults.encoder_jump_max_rad"], 40_000)
+    first = next(inputs)
+    state = reset(first)
+    seen = {k: [v, v] for k, v in state.items()}
+    for x in inputs:
+        env = step(x, state)
+        state = {k: float(env[f"{k}_next"]) for k in state}
+        for k, v in state.items():
+            seen[k] = [min(seen[k][0], v), max(seen[k][1], v)]
+    for k, (lo, hi) in seen.items():
+        assert box[k].contains(lo, hi), (k, (lo, hi), box[k])
+    # PID's integral term winds up far past the simulated envelope here: the static bound
+    # holds where the simulated one (the old source of the integrators' range) did not
+    if "xi" in seen:
+        env = design.simulated_envelope(params, name, EVIDENCE)
+        assert max(abs(v) for v in seen["xi"]) > 8 * env["xi"].mag
+
+
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_ranges_do_not_depend_on_the_sample_rate(params, name):
+    """1 kHz and 20 kHz give about the same analysed ranges (up to the one-step increment of
+    an integrator): nothing in them comes from a simulation whose length grows with the rate."""
+    from codegen.backends.fixed.ranges import state_ranges
+    from codegen.backends.inputs import input_ranges
+    from codegen.derive_control import param_values, system_for
+
+    def ranges(p):
+        return state_ranges(system_for(p, name), param_values(name, p), input_ranges(p))
+
+    slow = ranges(params)
+    fast = ranges(params.replace({"controller.sample_time_s": 5e-5}))
+    for k, (iv, source) in slow.items():
+        assert fast[k][1] == source
+        if source == "clamp":  # declared (a count of samples, dev_count, grows with the rate)
+            continue
+        # no wider (an integrator's one-step increment Ts*f shrinks with Ts), and not much
+        # narrower: the band, not the step count, sets it
+        lo, hi = fast[k][0].lo, fast[k][0].hi
+        assert lo >= iv.lo - 0.02 * iv.mag and hi <= iv.hi + 0.02 * iv.mag, k
+        assert fast[k][0].mag >= 0.9 * iv.mag, k
 
 
 @pytest.mark.parametrize("name", CONTROLLERS)

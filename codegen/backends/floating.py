@@ -51,6 +51,8 @@ FP_CONTRACT_OFF = (
 )
 
 
+_DIGITS: dict[tuple[str, str], str] = {}  # (type, value.hex()) -> shortest digits
+
 class FloatBackend(Backend):
     """What the float types share; a subclass gives the type and its literal digits."""
 
@@ -81,7 +83,10 @@ class FloatBackend(Backend):
         v = float(value)
         if not math.isfinite(v):
             raise ValueError(f"value {v!r} cannot be written as a C literal: expected a finite number")
-        text = self._digits(v)
+        key = v.hex()  # (-0.0 and 0.0 apart) the vectors repeat values: format each once
+        text = _DIGITS.get((self.name, key))
+        if text is None:
+            text = _DIGITS[(self.name, key)] = self._digits(v)
         if text.endswith("."):
             text += "0"
         if not any(c in text for c in ".eEn"):

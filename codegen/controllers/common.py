@@ -13,6 +13,8 @@ Pure SymPy: no file access, no numbers.
 """
 from __future__ import annotations
 
+from functools import lru_cache
+
 import sympy as sp
 
 from codegen.discrete import ContinuousLaw, Param, Signal, StateLaw
@@ -75,6 +77,7 @@ COMMON_INTERMEDIATES = ("theta_ref", "theta_d", "e", "e_dot", "u_raw")
 COMMON_OUTPUTS = ("torque", "theta_d", "error")
 
 
+@lru_cache(maxsize=None)  # pure: built once per process (SymPy construction costs)
 def _prefilter() -> tuple[list[tuple[str, sp.Expr]], list[StateLaw]]:
     """theta_d''' = wn^3 (theta_ref - theta_d) - 3 wn^2 theta_d' - 3 wn theta_d''."""
     inter = [("theta_ref", force_ref / k_lin)]
@@ -87,7 +90,7 @@ def _prefilter() -> tuple[list[tuple[str, sp.Expr]], list[StateLaw]]:
                  wn**3 * (sym("theta_ref") - pf_pos) - 3 * wn**2 * pf_vel - 3 * wn * pf_acc,
                  sp.S.Zero, block="prefilter", freeze=y_encoder_fault),
     ]
-    return inter, states
+    return tuple(inter), tuple(states)
 
 
 def _tracking(trim: bool) -> list[tuple[str, sp.Expr]]:
@@ -96,6 +99,7 @@ def _tracking(trim: bool) -> list[tuple[str, sp.Expr]]:
             ("e_dot", pf_vel - omega)]
 
 
+@lru_cache(maxsize=None)  # pure: built once per process (SymPy construction costs)
 def _supervisor() -> tuple[list[StateLaw], sp.Basic, sp.Basic, sp.Basic]:
     """Sampled-data supervision shared by every controller, on the (clamped) inputs.
 
@@ -143,9 +147,10 @@ def _supervisor() -> tuple[list[StateLaw], sp.Basic, sp.Basic, sp.Basic]:
                  sp.S.Zero, sp.S.Zero, discrete=sp.Piecewise((count + 1, outside), (0, True)),
                  clamp=(sp.S.Zero, sym("dev_samples"))),
     ]
-    return states, encoder, load_cell, deviation
+    return tuple(states), encoder, load_cell, deviation
 
 
+@lru_cache(maxsize=None)  # pure: built once per process (SymPy construction costs)
 def _trim_state() -> StateLaw:
     """trim' = k_trim (max(theta_d_prefilter, 0) - F_meas / (K_c b/2pi)): integral of the force
     error in angle units; frozen while the torque saturates, on an encoder or load-cell fault,
@@ -161,6 +166,7 @@ def _trim_state() -> StateLaw:
                     clamp=(-sym("trim_max"), sym("trim_max")))
 
 
+@lru_cache(maxsize=None)  # pure: built once per process (SymPy construction costs)
 def _saturation(u_raw: sp.Expr) -> tuple[sp.Expr, sp.Basic]:
     """Torque command clipped to +-Tmax, zero on an encoder fault; and whether it clipped."""
     clipped = sp.Min(sp.Max(u_raw, -Tmax), Tmax)
@@ -175,12 +181,12 @@ def assemble(name: str, doc: str, parts, trim: bool) -> ContinuousLaw:
     intermediates, the raw torque ``u_raw``. Order of the states: prefilter, trim (when on),
     supervisor, the law's own states. Outputs: torque, theta_d, error, then the law's own.
     """
-    pf_inter, states = _prefilter()
+    pf_inter, states = (list(x) for x in _prefilter())
     inter = pf_inter + _tracking(trim)
     if trim:
         states = states + [_trim_state()]
     sup_states, encoder, load_cell, deviation = _supervisor()
-    states = states + sup_states + list(parts.states)
+    states = states + list(sup_states) + list(parts.states)
     inter = inter + list(parts.intermediates) + [("u_raw", parts.u_raw)]
     torque, sat = _saturation(sym("u_raw"))
     outputs = [(Signal("torque", "N*m", "torque command, saturated"), torque),
