@@ -5,8 +5,9 @@ status and next state. Replaying a case loads the state, steps once and compares
 rounding never accumulates across cases (the per-step bound of the float32 drop).
 
 Cases come from two sources: samples of the ``paper-step`` closed loop (the reference in the
-loop with the simulated plant) and random states and inputs, a quarter of them far enough off
-to saturate the torque.
+loop with the simulated plant; its first 1501 samples, all of it at 1 kHz; rounded to the
+program's formats for a fixed drop, whose expected values are the bit-exact model's) and
+random states and inputs, a quarter of them far enough off to saturate the torque.
 
 The guard cases (:func:`guard_cases`, :func:`fixed_guard_cases`) are built around one closed-loop
 sample so that each trips one guard: every input NaN, +inf and -inf (float), below and above

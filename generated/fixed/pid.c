@@ -33,7 +33,7 @@ const pid_params_t pid_params_default = {
     .trim_max = 1288490189, /* 0.6 in Q0.31 */
     .dev_samples = 1048576000, /* 500 in Q10.21 */
     .c15 = 2063876720, /* 1.92213498 in Q1.30 */
-    .lead_over_2pi = 87496355, /* 0.00127323954 in */
+    .lead_over_2pi = 10937044, /* 0.00127323954 in */
 };
 
 void pid_init(pid_state_t *st, const pid_params_t *p)
@@ -124,7 +124,7 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     const int32_t t23 = asmcgen_rsr32(st->pf_vel, 1);
     const int32_t t24 = asmcgen_rsr32_small(in_omega, 1);
     const int32_t t25 = t23 - t24;
-    const int32_t t32 = asmcgen_rsr32(st->xi, 7);
+    const int32_t t32 = asmcgen_rsr32(st->xi, 4);
     const int32_t t33 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t32, 32) + asmcgen_mul64(p->kd, t25) + asmcgen_mul64(p->kp, t21)), 32); /* in range by construction */
     const int32_t t34 = asmcgen_rsr32_small(in_force, 1);
     const int32_t t35 = asmcgen_rsr32_small(in_force_ref, 1);
@@ -196,10 +196,11 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     const int32_t t186 = asmcgen_max_i32(t179, t185);
     const int32_t t187 = asmcgen_min_i32(p->dev_samples, t186);
     st->dev_count = t187;
-    const int32_t t193 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c15, t21)), 32); /* in range by construction */
-    const int32_t t194 = asmcgen_add_sat32(st->xi, t193);
-    const bool t195 = t43 || t60;
-    const int32_t t196 = t195 ? st->xi : t194;
-    st->xi = t196;
+    const int32_t t194 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c15, t21)), 32); /* in range by construction */
+    const int32_t t195 = asmcgen_rsr32_small(t194, 3);
+    const int32_t t196 = asmcgen_add_sat32(st->xi, t195);
+    const bool t197 = t43 || t60;
+    const int32_t t198 = t197 ? st->xi : t196;
+    st->xi = t198;
     out->status = status | (t43 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t54 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t60 ? ASMCGEN_STATUS_SATURATED : 0u) | (t67 ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
 }

@@ -132,7 +132,7 @@ typedef struct {
     int32_t trim_max; /**< [Q0.31] trim_max = 0.6, quantisation error 9.3e-11 */
     int32_t dev_samples; /**< [Q10.21] dev_samples = 500, quantisation error 0 */
     int32_t c15; /**< [Q1.30] c15 = 1.92213498, quantisation error 1.2e-10 */
-    int32_t lead_over_2pi; /**< [Q-5.36] lead_over_2pi = 0.00127323954, quantisation error 4e-12 */
+    int32_t lead_over_2pi; /**< [Q-2.33] lead_over_2pi = 0.00127323954, quantisation error 4.8e-11 */
 } pid_params_t;
 
 /** State: RAM, one per axis. */
@@ -146,7 +146,7 @@ typedef struct {
     int32_t f_prev; /**< [N, Q10.21] previous load-cell reading */
     int32_t anchor; /**< [rad, Q2.29] angle at the last change of the load-cell reading */
     int32_t dev_count; /**< [samples, Q10.21] consecutive samples with |force_ref - force| above the band */
-    int32_t xi; /**< [N*m, Q6.25] integral term Ki*int(e) */
+    int32_t xi; /**< [N*m, Q9.22] integral term Ki*int(e) */
     bool ready; /**< [1] true after a reset */
 } pid_state_t;
 

@@ -12,7 +12,7 @@
 #include "smc.h"
 
 const smc_params_t smc_params_default = {
-    .c1 = 104857600, /* 1600 in Q15.16 */
+    .c1 = 209715200, /* 1600 in Q14.17 */
     .c2 = 1342177280, /* 80 in Q7.24 */
     .c0 = -291599781, /* -2.17258767 in Q4.27 */
     .c3 = 1612403688, /* 48.0533745 in Q6.25 */
@@ -202,12 +202,13 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
     const int32_t t201 = asmcgen_max_i32(t194, t200);
     const int32_t t202 = asmcgen_min_i32(p->dev_samples, t201);
     st->dev_count = t202;
-    const int32_t t208 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->Ts, t21)), 32); /* in range by construction */
-    const int32_t t209 = asmcgen_add_sat32(st->ie, t208);
-    const int32_t t210 = asmcgen_abs32(t32);
-    const bool t213 = t210 > p->s_band;
-    const bool t214 = t58 || t75 || t213;
-    const int32_t t215 = t214 ? st->ie : t209;
-    st->ie = t215;
+    const int32_t t209 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->Ts, t21)), 32); /* in range by construction */
+    const int32_t t210 = asmcgen_rsr32_small(t209, 1);
+    const int32_t t211 = asmcgen_add_sat32(st->ie, t210);
+    const int32_t t212 = asmcgen_abs32(t32);
+    const bool t215 = t212 > p->s_band;
+    const bool t216 = t58 || t75 || t215;
+    const int32_t t217 = t216 ? st->ie : t211;
+    st->ie = t217;
     out->status = status | (t58 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t69 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t75 ? ASMCGEN_STATUS_SATURATED : 0u) | (t82 ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
 }

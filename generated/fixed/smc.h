@@ -115,7 +115,7 @@ typedef struct {
  *  A parameter used in several formats has one field per format (name_q<frac>); neg_<name>
  *  holds -name for a subtracted term, so that every product is a multiply-accumulate. */
 typedef struct {
-    int32_t c1; /**< [Q15.16] c1 = 1600, quantisation error 0 */
+    int32_t c1; /**< [Q14.17] c1 = 1600, quantisation error 0 */
     int32_t c2; /**< [Q7.24] c2 = 80, quantisation error 0 */
     int32_t c0; /**< [Q4.27] c0 = -2.17258767, quantisation error 1.5e-09 */
     int32_t c3; /**< [Q6.25] c3 = 48.0533745, quantisation error 1.2e-08 */
@@ -155,7 +155,7 @@ typedef struct {
     int32_t f_prev; /**< [N, Q10.21] previous load-cell reading */
     int32_t anchor; /**< [rad, Q2.29] angle at the last change of the load-cell reading */
     int32_t dev_count; /**< [samples, Q10.21] consecutive samples with |force_ref - force| above the band */
-    int32_t ie; /**< [rad*s, Q-4.35] integral of the angle error */
+    int32_t ie; /**< [rad*s, Q-3.34] integral of the angle error */
     bool ready; /**< [1] true after a reset */
 } smc_state_t;
 

@@ -2,12 +2,12 @@
 
 Every signal is an ``int32_t`` with its own binary point: value = raw / 2^frac. The package
 
-1. finds the range of every state (``ranges``): the clamp where the law has one; for a linear
-   block (prefilter, observer) the exact bounded-input bound of its impulse response, driven
-   by the input ranges; for the integrators (integral of e, PID integral term), which no range
-   argument bounds on its own, the envelope of the simulated scenarios. Then it checks the
-   result against the envelope of the simulated scenarios (every state and every named
-   intermediate must lie inside its analysed range; ``program``, envelope from ``design``);
+1. finds the range of every state from the law's structure (``ranges``; the same at any
+   sample rate): the clamp where the law has one; for a linear block (prefilter, observer)
+   the exact bounded-input bound of its impulse response, driven by the input ranges; for an
+   integrator (integral of e, PID integral term) its integration band, the test |g| > c
+   of its freeze condition (|s| > s_band, the torque saturation) that bounds it while it
+   integrates; the simulated envelope only for a state none of these bounds (``design``);
 2. lowers every assignment of the step to integer operations over nodes whose ranges come
    from interval arithmetic (``lower``, ``intervals``); each node gets the most fractional bits
    that hold its range times (1 + margin) in an int32 (``qformat``), and an intermediate sum no
