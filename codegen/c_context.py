@@ -59,9 +59,16 @@ def unit_of(expr: sp.Expr, units: Mapping[str, sp.Expr]) -> sp.Expr:
     raise ValueError(f"cannot find the unit of {expr}")
 
 
+def _monomial(u: sp.Expr) -> bool:
+    """A product of powers of unit symbols (and a number): SymPy keeps it in its simplest
+    form as built, so simplify (whose first call imports sympy.physics) leaves it alone."""
+    return all(f.is_Number or (b.is_Symbol and e.is_Rational)
+               for f in sp.Mul.make_args(u) for b, e in [f.as_base_exp()])
+
+
 @lru_cache(maxsize=512)
 def _unit_text(u: sp.Expr) -> str:
-    u = sp.powsimp(sp.simplify(u))
+    u = u if _monomial(u) else sp.powsimp(sp.simplify(u))
     if u == 1:
         return "1"
     return sp.sstr(u).replace("**", "^")

@@ -9,7 +9,7 @@ from codegen import controllers
 from codegen.vectors import random_case
 import sympy as sp
 
-from codegen.derive_control import derive_controller, param_values
+from codegen.derive_control import derive_controller, param_values, system_for
 from codegen.derive_plant import derive_plant
 from codegen.status import FLAG_MASKS
 from firmware_sim.physics import axis_constants
@@ -164,3 +164,23 @@ def test_step_has_no_division_and_parameter_products_are_hoisted(params):
 def test_invalid_method():
     with pytest.raises(ValueError, match="expected one of euler, tustin"):
         derive_controller("pid", "rk4", 1e-3)
+
+
+def test_unit_text_of_monomials_is_the_simplified_text(params):
+    """The unit of a coefficient is printed without simplify when it is a product of powers
+    of unit symbols; for every coefficient of every built-in law that is the text simplify
+    would give (and a unit that is no monomial still goes through simplify)."""
+    from codegen.c_context import _unit_expr, _unit_text, unit_of
+
+    def slow(u):
+        u = sp.powsimp(sp.simplify(u))
+        return "1" if u == 1 else sp.sstr(u).replace("**", "^")
+
+    for name in controllers.names():
+        system = system_for(params, name)
+        units = {p.name: _unit_expr(p.unit) for p in system.params}
+        for sym, e in system.coefficients:
+            units[sym.name] = unit_of(e, units)
+            assert _unit_text(units[sym.name]) == slow(units[sym.name]), sym
+    N, m = sp.symbols("N m", positive=True)
+    assert _unit_text(N * m + N) == slow(N * m + N)
