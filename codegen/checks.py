@@ -196,6 +196,12 @@ def _constant(m: sp.Matrix, params: set[sp.Symbol]) -> bool:
     return m.free_symbols <= params and not m.has(*_SWITCHING)
 
 
+@lru_cache(maxsize=256)
+def _jacobian(exprs: tuple[sp.Expr, ...], syms: tuple[sp.Symbol, ...]) -> sp.ImmutableMatrix:
+    """d exprs / d syms (a block shared by the laws, the prefilter: taken once)."""
+    return sp.ImmutableMatrix(sp.Matrix(list(exprs)).jacobian(list(syms)))
+
+
 def _closed_form_poles(jc: sp.Matrix) -> tuple[sp.Expr, ...] | None:
     return _roots(sp.ImmutableMatrix(jc))
 
@@ -232,10 +238,10 @@ def _analysis(system: DiscreteSystem) -> _Analysis:
     blocks = []
     for blk in state_blocks(law):
         syms = [_real(s.signal.name) for s in blk.members]
-        jc = sp.Matrix([expand(s.derivative) for s in blk.members]).jacobian(syms)
+        jc = _jacobian(tuple(expand(s.derivative) for s in blk.members), tuple(syms))
         if not _constant(jc, params) or jc.is_zero_matrix:
             continue  # nonlinear (adaptive gain) or a pure integrator
-        jd = sp.Matrix([expand(nxt[s.signal.name]) for s in blk.members]).jacobian(syms)
+        jd = _jacobian(tuple(expand(nxt[s.signal.name]) for s in blk.members), tuple(syms))
         if not _constant(jd, params):
             continue
         poles, zpoles = _closed_form_poles(jc), _closed_form_poles(jd)
