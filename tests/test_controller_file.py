@@ -169,3 +169,30 @@ def test_discrete_system_of_the_law(pd_dob, params):
     system = system_for(load_params(), "pd_dob")
     assert [s.name for s in system.states][-1] == "z"
     assert {s.name for s in system.outputs} == {"y_torque", "y_theta_d", "y_error", "y_td_hat"}
+
+
+def test_integrator_without_a_band_takes_the_simulated_envelope(tmp_path):
+    """A state the law's structure does not bound (an integrator with no clamp and no band in
+    its freeze condition): the range analysis says so, and the fixed design falls back to the
+    simulated envelope for it alone."""
+    from codegen.backends.fixed import design
+    from codegen.backends.fixed.ranges import state_ranges
+    from codegen.backends.inputs import input_ranges
+    from codegen.params import load_params
+    from firmware_sim.evidence import EVIDENCE
+
+    path = _variant(tmp_path, "pd_int", 'block="observer", freeze=encoder_fault)]',
+                    'block="observer", freeze=encoder_fault),\n'
+                    '                    StateLaw(Signal("acc", "rad*s", "integral of e"), e, 0 * e,'
+                    ' freeze=encoder_fault)]')
+    controllers.load_file(path)
+    try:
+        p = load_params()
+        with pytest.raises(ValueError, match="state acc: no range from the law's structure"):
+            state_ranges(system_for(p, "pd_dob"), param_values("pd_dob", p), input_ranges(p))
+        prog = design.fixed_program(p, "pd_dob", EVIDENCE)
+        src = {s["name"]: s["source"] for s in prog.states}
+        assert src["acc"] == "simulated envelope x8"
+        assert src["z"] == "bounded-input bound"
+    finally:
+        controllers.unregister("pd_dob")
