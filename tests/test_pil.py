@@ -219,3 +219,7 @@ def test_bench_host_only_json(tmp_path, capsys):
     doc = json.loads(out.read_text())
     for key in ("python_reference_steps_per_s", "cffi_sil_steps_per_s", "c_loop_steps_per_s"):
         assert doc["host"][key] > 0
+    # the generation rows: every drop made, at 1, 10 and 20 kHz
+    gen = doc["generate"]
+    assert list(gen) == ["float32", "fixed", "fixed at 10 kHz", "fixed at 20 kHz"]
+    assert all(r["ok"] and r["wall_s"] > 0 for r in gen.values()), gen
