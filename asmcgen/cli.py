@@ -64,7 +64,9 @@ def _controllers(args: argparse.Namespace) -> tuple[str, ...]:
 
 
 def _load(args: argparse.Namespace) -> Params:
-    return load_params(args.config, args.overrides)
+    bits = getattr(args, "coefficient_bits", None)  # generate, bench: fixed.coefficient_bits
+    extra = [f"fixed.coefficient_bits={bits}"] if bits is not None else []
+    return load_params(args.config, [*args.overrides, *extra])
 
 
 def _refuse(params: Params, names: Sequence[str], backend=None) -> None:
@@ -340,8 +342,10 @@ def _bench(args: argparse.Namespace) -> int:
         with tempfile.TemporaryDirectory(prefix="asmcgen-bench-") as tmp:
             drops = bench.generate_drops(params, Path(tmp))
             rows = bench.target_costs(params, drops, Path(tmp), _controllers(args))
+            variants = [] if args.no_variants else bench.variant_costs(params, Path(tmp))
         doc["targets"] = rows
-        print(bench.table_text(rows))
+        doc["variants"] = variants
+        print(bench.table_text(rows, variants))
         if args.cost_md:
             atomic_write(Path(args.cost_md),
                          cost_markdown(rows, params["controller.sample_time_s"],
@@ -506,6 +510,11 @@ def build_parser() -> argparse.ArgumentParser:
     g = sub.add_parser("generate", help="generate the C source drop")
     _add_config_args(g)
     g.add_argument("--numeric", choices=NUMERIC_CHOICES, default=NUMERIC_CHOICES[0])
+    g.add_argument("--coefficient-bits", type=int, choices=(16, 32), metavar="{16,32}",
+                   help="fixed drop: significant bits of every product coefficient (sets "
+                        "fixed.coefficient_bits; default: the parameter file's, 32): 16 stores "
+                        "them as int16, two MULS per product on Cortex-M0/M0+; --explain prints "
+                        "the precision it costs")
     g.add_argument("--schedule", action="store_true",
                    help="also emit the layup pressure schedule ([layup]) as a const table "
                         "with a lookup function (asmcgen_schedule.[ch])")
@@ -543,6 +552,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write the target table as Markdown (generated/COST.md is the "
                         "committed one)")
     b.add_argument("--targets-only", action="store_true", help="skip the host throughput")
+    b.add_argument("--no-variants", action="store_true",
+                   help="skip the variant rows (the fixed drop with fixed.coefficient_bits = "
+                        "16 on Cortex-M0+)")
     b.add_argument("--host-only", action="store_true", help="skip the cross builds")
     b.set_defaults(func=cmd_bench)
 

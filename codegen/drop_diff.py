@@ -5,8 +5,9 @@ Pure: reads the two folders' ``manifest.json`` and ``parameters.toml``, writes n
 no controller. Four kinds of change, each a :class:`Change`:
 
 - parameters: a key whose value changed, was added or removed (``parameters.toml``);
-- formats: the format of a struct field (``Qm.n`` of a fixed-point drop, the float type of a
-  float drop) and the declared range of an input;
+- formats: the format of a struct field (``Qm.n`` of a fixed-point drop, ``Qm.n int16`` for a
+  16-bit coefficient, the float type of a float drop), the declared range of an input, and
+  a fixed drop's coefficient bits (``--coefficient-bits``: every product coefficient field);
 - API: controllers, functions and types, struct fields (added, removed, reordered, another
   unit or C type), the numeric type, the sample time (the rate the drive calls ``step`` at),
   the status bits, the source files, the schedule table;
@@ -15,7 +16,8 @@ no controller. Four kinds of change, each a :class:`Change`:
 A change breaks the integration (:attr:`Change.breaking`, exit status 1 of the command) when
 code written against OLD may be wrong with NEW without a compile error, or no longer builds:
 a changed format of an input or output (the ``<C>_<FIELD>_FRAC_BITS`` the hooks convert
-with) or of a parameter (a params struct built for OLD is misread); anything removed,
+with) or of a parameter (a params struct built for OLD is misread; so does another
+coefficient bits); anything removed,
 renamed, reordered or retyped; a new input or parameter field (the caller must fill it);
 another numeric type or sample time. Additions that existing code need not know about (a
 controller, a function, an output or state field, a source or header file, a status bit, a
@@ -243,6 +245,11 @@ def _drop_level(d: DropDiff) -> None:
     if a["sample_time_s"] != b["sample_time_s"]:
         _api(d, f"sample time: {a['sample_time_s']!r} s -> {b['sample_time_s']!r} s (the rate "
                 "the drive must call step at)")
+    bits_a, bits_b = a.get("coefficient_bits", 32), b.get("coefficient_bits", 32)
+    if a["numeric"] == b["numeric"] == "fixed" and bits_a != bits_b:
+        d.changes.append(Change("formats", f"coefficient bits: {bits_a} -> {bits_b} (every "
+                                           "product coefficient field: another format and "
+                                           "range, int16 at 16)", True))
     for key in FILE_LISTS:
         old, new = a[key], b[key]
         for f in old:

@@ -73,7 +73,8 @@ def controller_files() -> tuple[str, ...]:
 
 
 def _command(numeric: str, controllers: Sequence[str], schedule: bool = False,
-             cost_file: str | None = None, files: Sequence[str] = ()) -> str:
+             cost_file: str | None = None, files: Sequence[str] = (),
+             coefficient_bits: int | None = None) -> str:
     """The command that regenerates the drop, its parameters read from the drop's own
     parameters.toml (the paths of the cost table and of controller files as given)."""
     which = "all" if tuple(controllers) == registry.names() else ",".join(controllers)
@@ -82,6 +83,8 @@ def _command(numeric: str, controllers: Sequence[str], schedule: bool = False,
         words += ["--controller-file", f]
     if schedule:
         words.append("--schedule")
+    if coefficient_bits is not None:
+        words += ["--coefficient-bits", str(coefficient_bits)]
     if cost_file:
         words += ["--cost", cost_file]
     words += ["--config", PARAMETERS_FILE]
@@ -105,7 +108,10 @@ def drop_context(params: Params, numeric: str = "float32",
     drop = ctx["drop"]
     files = controller_files()
     drop["inputs_sha256"] = inputs_sha256(params, numeric, controllers, schedule)
-    drop["command"] = _command(numeric, controllers, schedule, cost_file, files)
+    bits = params["fixed.coefficient_bits"]
+    drop["coefficient_bits"] = bits if numeric == "fixed" else None
+    drop["command"] = _command(numeric, controllers, schedule, cost_file, files,
+                               bits if numeric == "fixed" and bits != 32 else None)
     drop["regenerate"] = {"command": drop["command"], "config": PARAMETERS_FILE,
                           "numeric": numeric, "controllers": list(controllers),
                           "schedule": bool(schedule),
@@ -261,7 +267,8 @@ def manifest(ctx: dict[str, Any], files: Sequence[str]) -> dict[str, Any]:
             "inputs": [field(f, range=ranges[f["name"]]) for f in c["inputs"]],
             "outputs": [field(f) for f in c["outputs"]] + [status],
             "state": [field(f) for f in c["states"]],
-            "params": [field(p, value=p["value"]) for p in c["params"]],
+            "params": [field(p, value=p["value"], **({"bits": p["bits"]} if "bits" in p else {}))
+                       for p in c["params"]],
             "vectors": len(ctx["vectors"][n]["rows"]),
             "guard_vectors": len(ctx["vectors"][n]["guard_rows"]),
         }
@@ -277,6 +284,8 @@ def manifest(ctx: dict[str, Any], files: Sequence[str]) -> dict[str, Any]:
                   "make_fragment": "asmcgen.mk"},
         "inputs_sha256": drop["inputs_sha256"],
         "parameters": {"file": PARAMETERS_FILE, "sha256": drop["parameters_sha256"]},
+        **({"coefficient_bits": drop["coefficient_bits"]}
+           if drop.get("coefficient_bits") is not None else {}),
         "regenerate": drop["regenerate"],
         "status_bits": manifest_bits(),
         "status_trip_mask": trip_mask(),

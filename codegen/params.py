@@ -27,6 +27,8 @@ DEFAULT_PARAMS_NAME = "default_params.toml"
 # The force-deviation counter counts samples: at most this many, so that every count is exact
 # in float32 (2^24) and fits the fixed-point formats with room to spare.
 MAX_DEVIATION_SAMPLES = 1_000_000
+# significant bits of a fixed-point product coefficient (fixed.coefficient_bits)
+COEFFICIENT_BITS = (16, 32)
 
 
 class ConfigError(Exception):
@@ -135,6 +137,7 @@ CORE_SCHEMA: dict[str, dict[str, Spec]] = {
         "force_min_n": number(-1e6, 1e6),
         "force_max_n": number(-1e6, 1e6),
         "margin_pct": nonneg(400.0),
+        "coefficient_bits": integer(16, 32),
     },
     "faults": {
         "encoder_jump_max_rad": positive(1e3),
@@ -287,6 +290,9 @@ def _check_cross(origin: str, values: Mapping[str, Mapping[str, Any]]) -> None:
             f"from 2 * process.tow_step_edge_mm ({2.0 * pr['tow_step_edge_mm']:g}) to "
             f"process.tow_step_spacing_mm ({pr['tow_step_spacing_mm']:g})")
     fx = values["fixed"]
+    if fx["coefficient_bits"] not in COEFFICIENT_BITS:
+        raise ConfigError(f"{origin}: key 'fixed.coefficient_bits' = {fx['coefficient_bits']!r}: "
+                          f"expected one of {', '.join(map(str, COEFFICIENT_BITS))}")
     for lo, hi in (("theta_min_rad", "theta_max_rad"), ("force_min_n", "force_max_n")):
         if not fx[lo] < fx[hi]:
             raise ConfigError(f"{origin}: key 'fixed.{hi}' = {fx[hi]!r}: expected more than "

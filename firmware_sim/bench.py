@@ -38,13 +38,16 @@ def vector_cases(params: Params, name: str, numeric: str) -> list[dict[str, list
 
 
 def target_costs(params: Params, drops: dict[str, Path], work: Path,
-                 controllers: Sequence[str] | None = None) -> list[dict[str, Any]]:
+                 controllers: Sequence[str] | None = None,
+                 cores: Sequence[str] | None = None) -> list[dict[str, Any]]:
     controllers = registry.names() if controllers is None else controllers
+    cores = list(TARGETS) if cores is None else cores
 
     ts = params["controller.sample_time_s"]
     rows = []
     cases = {}
-    for tname, target in TARGETS.items():
+    for tname in cores:
+        target = TARGETS[tname]
         for opt in OPT_LEVELS:
             build = cross_build(drops[target.numeric], tname, opt, work / f"{tname}{opt}")
             for name in controllers:
@@ -81,6 +84,27 @@ def target_costs(params: Params, drops: dict[str, Path], work: Path,
     return choose_opt(rows)
 
 
+# Variant drops the bench measures besides the default ones: (label, parameter overrides,
+# cores), each row marked with its label. fixed.coefficient_bits = 16: the issue's M0+ row.
+VARIANTS = (("coefficient-bits 16", {"fixed.coefficient_bits": 16}, ("cortex-m0plus",)),)
+
+
+def variant_costs(params: Params, work: Path, controllers: Sequence[str] = ("asmc_dob",)
+                  ) -> list[dict[str, Any]]:
+    """The rows of each variant drop (``VARIANTS``) on its cores, both optimisation levels."""
+    rows = []
+    for i, (label, changes, cores) in enumerate(VARIANTS):
+        vparams = params.replace(changes)
+        numeric = {TARGETS[c].numeric for c in cores}
+        d = {}
+        for n in numeric:
+            d[n] = work / f"variant{i}-{n}"
+            write_drop(render_drop(drops.drop_context(vparams, n)), d[n])
+        sub = target_costs(vparams, d, work / f"variant{i}", controllers, cores)
+        rows += [{**r, "variant": label} for r in sub]
+    return rows
+
+
 def choose_opt(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Mark (``opt_chosen``) per core and controller the optimisation level with fewer
     worst-case cycles at the target's wait states (then fewer mean cycles; -Os on a tie)."""
@@ -96,10 +120,11 @@ def choose_opt(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
-def target_summary(rows: list[dict[str, Any]]) -> list[tuple[str, str]]:
+def target_summary(rows: list[dict[str, Any]], variants: Sequence[dict[str, Any]] = ()
+                   ) -> list[tuple[str, str]]:
     """The issue's target rows that the target figures give (ASMC-DOB, every guard)."""
-    def pick(core, field, opt=None):
-        vals = [r[field] for r in rows if r["target"] == core and r["controller"] == "asmc_dob"
+    def pick(core, field, opt=None, among=rows):
+        vals = [r[field] for r in among if r["target"] == core and r["controller"] == "asmc_dob"
                 and (opt is None or r["opt"] == opt)]
         return min(vals) if vals else None
 
@@ -119,6 +144,13 @@ def target_summary(rows: list[dict[str, Any]]) -> list[tuple[str, str]]:
         v = pick(core, field)
         if v is not None:
             out.append((label, f"{v:,.0f}"))
+    for label, field in (("instructions mean", "instructions_mean"),
+                         ("cycles mean at 0 wait states", "cycles_mean")):
+        v = pick("cortex-m0plus", field,
+                 among=[r for r in variants if r["variant"] == "coefficient-bits 16"])
+        if v is not None:
+            out.append((f"M0+ fixed --coefficient-bits 16, {label} (better of -O2/-Os)",
+                         f"{v:,.0f}"))
     stack = [(pick(c, "stack_measured_bytes", "-Os"), pick(c, "stack_measured_bytes", "-O2"))
              for c in ("cortex-m3", "cortex-m0plus")]
     if all(a is not None for pair in stack for a in pair):
@@ -153,25 +185,28 @@ def host_throughput(params: Params, repeat: int = 3) -> dict[str, float]:
     return out
 
 
-def table_text(rows: list[dict[str, Any]]) -> str:
-    """The target figures as printed by ``asmcgen bench``: the table, the chosen optimisation
-    per core, the issue's target rows."""
+def table_text(rows: list[dict[str, Any]], variants: Sequence[dict[str, Any]] = ()) -> str:
+    """The target figures as printed by ``asmcgen bench``: the table, the variant rows, the
+    chosen optimisation per core, the issue's target rows."""
     from codegen.cost_table import chosen_lines
 
     head = (f"{'core':<14}{'numeric':<9}{'opt':<5}{'controller':<10}{'instr mean':>11}"
             f"{'worst':>7}{'cyc mean':>9}{'worst':>7}{'WS':>3}{'worst@WS':>9}{'ROM B':>7}"
             f"{'RAM B':>7}{'stack B':>9}{'CPU% 0WS':>9}{'@WS':>7}  chosen")
     out = [head]
-    for r in rows:
+    for r in [*rows, *variants]:
+        if "variant" in r and r is variants[0]:
+            out += ["", "variants:"]
+        tag = f"  ({r['variant']})" if "variant" in r else ""
         out.append(f"{r['target']:<14}{r['numeric']:<9}{r['opt']:<5}{r['controller']:<10}"
                    f"{r['instructions_mean']:>11.0f}{r['instructions_worst']:>7}"
                    f"{r['cycles_mean']:>9.0f}{r['cycles_worst']:>7}{r['wait_states']:>3}"
                    f"{r['cycles_worst_ws']:>9}{r['rom_bytes']:>7}{r['ram_bytes']:>7}"
                    f"{r['stack_measured_bytes']:>9}{r['cpu_load_0ws_pct']:>9.2f}"
-                   f"{r['cpu_load_pct']:>7.2f}  {'yes' if r['opt_chosen'] else ''}")
+                   f"{r['cpu_load_pct']:>7.2f}  {'yes' if r['opt_chosen'] else ''}{tag}")
     out += ["", "chosen by worst-case cycles at the stated wait states:"]
     out += [f"  {line}" for line in chosen_lines(rows)]
-    summary = target_summary(rows)
+    summary = target_summary(rows, variants)
     if summary:
         out += ["", "issue targets (ASMC-DOB):"]
         out += [f"  {label:<66}{value:>14}" for label, value in summary]

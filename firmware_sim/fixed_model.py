@@ -64,8 +64,8 @@ class FixedModel:
         near = False
         for n in nodes:
             op = n.op
-            if op == "param":
-                v[n.id] = n.raw
+            if op == "param":  # a 16-bit coefficient: its low 16 bits, signed (as the C reads it)
+                v[n.id] = ((n.raw & 0xFFFF) ^ 0x8000) - 0x8000 if n.coef16 else n.raw
             elif op == "input":
                 i = self._inputs[n.name]
                 x = raw_inputs[n.name]

@@ -120,6 +120,8 @@ int32_t w_abs32(int32_t x);
 int32_t w_rsr32_small(int32_t x, unsigned s);
 int64_t w_mul64(int32_t a, int32_t b);
 int64_t w_mul64_halves(int32_t a, int32_t b);
+int64_t w_mul64_c16s(int32_t c, int32_t x, unsigned s);
+int64_t w_mul64_c16s_halves(int32_t c, int32_t x, unsigned s);
 int32_t w_add_sat32(int32_t a, int32_t b);
 int32_t w_add_sat32_portable(int32_t a, int32_t b);
 int64_t w_mulsgn64(int32_t x, int32_t sg);
@@ -142,6 +144,7 @@ int32_t w_rsr32(int32_t x, unsigned s) { return asmcgen_rsr32(x, s); }
 int32_t w_abs32(int32_t x) { return asmcgen_abs32(x); }
 int32_t w_rsr32_small(int32_t x, unsigned s) { return asmcgen_rsr32_small(x, s); }
 int64_t w_mul64(int32_t a, int32_t b) { return asmcgen_mul64(a, b); }
+int64_t w_mul64_c16s(int32_t c, int32_t x, unsigned s) { return asmcgen_mul64_c16s(c, x, s); }
 int32_t w_add_sat32(int32_t a, int32_t b) { return asmcgen_add_sat32(a, b); }
 int64_t w_mulsgn64(int32_t x, int32_t sg) { return asmcgen_mulsgn64(x, sg); }
 int32_t w_mulsgn32(int32_t x, int32_t sg) { return asmcgen_mulsgn32(x, sg); }
@@ -153,6 +156,8 @@ int64_t w_asr64_words(int64_t x, unsigned n) { return asmcgen_asr64_words(x, n);
 #define asmcgen_rsr64 h_rsr64
 #define asmcgen_rsr32 h_rsr32
 #define asmcgen_mul64 h_mul64
+#define asmcgen_mul64_c16 h_mul64_c16
+#define asmcgen_mul64_c16s h_mul64_c16s
 #define asmcgen_mulsgn64 h_mulsgn64
 #define asmcgen_mulsgn32 h_mulsgn32
 #define asmcgen_lsl64 h_lsl64
@@ -174,6 +179,7 @@ int64_t w_asr64_words(int64_t x, unsigned n) { return asmcgen_asr64_words(x, n);
 #include "asmcgen_fixed.h"
 #pragma pop_macro("__GNUC__")
 int64_t w_mul64_halves(int32_t a, int32_t b) { return h_mul64(a, b); }
+int64_t w_mul64_c16s_halves(int32_t c, int32_t x, unsigned s) { return h_mul64_c16s(c, x, s); }
 int32_t w_add_sat32_portable(int32_t a, int32_t b) { return h_add_sat32(a, b); }
 int64_t w_asr64_words_halves(int64_t x, unsigned n) { return h_asr64_words(x, n); }
 """
@@ -271,6 +277,17 @@ def test_mul64_both_forms_exact(helpers, a, b):
     Thumb-1 form (built here on the host with ASMCGEN_MUL64_HALVES)."""
     assert helpers.w_mul64(a, b) == a * b
     assert helpers.w_mul64_halves(a, b) == a * b
+
+
+@HYP
+@given(c=int32 | st.sampled_from(EDGES32), x=int32 | st.sampled_from(EDGES32),
+       s=st.integers(0, 16))
+def test_mul64_c16s_both_forms_exact(helpers, c, x, s):
+    """The 16-bit coefficient product c16 * x * 2^s (c16: c's low 16 bits, signed), in the
+    host form and the two-MULS Thumb-1 form built on the host."""
+    c16 = ((c & 0xFFFF) ^ 0x8000) - 0x8000
+    assert helpers.w_mul64_c16s(c, x, s) == c16 * x * 2**s
+    assert helpers.w_mul64_c16s_halves(c, x, s) == c16 * x * 2**s
 
 
 @HYP

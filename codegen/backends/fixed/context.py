@@ -37,6 +37,18 @@ def _align64(expr: str, f_from: int, f_to: int) -> str:
     return expr
 
 
+def _mul_c16(c: str, x: str, f: int, acc: int) -> tuple[str, int]:
+    """The exact product of a 16-bit coefficient and a node (frac ``f``) for an accumulator at
+    ``acc``, and the frac it comes out at: the shift up to the accumulator is the helper's
+    (``asmcgen_mul64_c16s`` for 0..15 bits, ``asmcgen_mul64_c16`` for 16)."""
+    s = acc - f
+    if 0 <= s < 16:
+        return f"asmcgen_mul64_c16s({c}, {x}, {s})", acc
+    if s < 0:
+        return f"asmcgen_mul64_c16s({c}, {x}, 0)", f
+    return f"asmcgen_mul64_c16({c}, {x})", f + 16
+
+
 def _sum_statement(n: Node, g) -> str:
     """A sum in int64 (products exact, one accumulator) or, when no partial sum can leave
     int32 (the generator's bound), in int32."""
@@ -60,6 +72,8 @@ def _sum_statement(n: Node, g) -> str:
             if nb.op == "sgn" or na.op == "sgn":
                 x, sg = (na, nb) if nb.op == "sgn" else (nb, na)
                 expr = f"asmcgen_mulsgn{'64' if wide else '32'}({_ref(x)}, {_ref(sg)})"
+            elif na.coef16:  # a 16-bit coefficient: two MULS, shifted onto the accumulator
+                expr, f = _mul_c16(_ref(na), _ref(nb), f, n.acc_frac)
             else:
                 expr = f"asmcgen_mul64({_ref(na)}, {_ref(nb)})"
         if wide:
@@ -186,7 +200,8 @@ def fixed_controller_context(prog: FixedProgram, doc: str, method: str,
                              "reset": prog.reset_state[s["name"]], "source": s["source"],
                              "range": [s["range"].lo, s["range"].hi]}) for s in prog.states],
         "params": [{"name": p["name"], "frac": p["frac"], "raw": p["raw"], "value": p["value"],
-                    "format": format_name(p["frac"]), "error": p["error"], "param": p["param"]}
+                    "format": format_name(p["frac"]) + (" int16" if p["bits"] == 16 else ""),
+                    "bits": p["bits"], "error": p["error"], "param": p["param"]}
                    for p in prog.params],
         "statements": statements,
         "body": body,

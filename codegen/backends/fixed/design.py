@@ -18,7 +18,7 @@ from codegen.backends.fixed.intervals import Interval
 from codegen.backends.fixed.ir import FixedProgram
 from codegen.backends.fixed.program import build_program, check_increments
 from codegen.backends.fixed.ranges import strip_freeze
-from codegen.backends.fixed.report import explain_text
+from codegen.backends.fixed.report import explain_text, precision_text
 from codegen.backends.inputs import input_ranges
 from codegen import controllers
 from codegen.derive_control import param_values, system_for
@@ -59,7 +59,8 @@ def fixed_program(params: Params, name: str, evidence: Evidence) -> FixedProgram
         system = system_for(params, name)
         _CACHE[key] = build_program(system, param_values(name, params), input_ranges(params),
                                     simulated_envelope(params, name, evidence),
-                                    params["fixed.margin_pct"] / 100.0)
+                                    params["fixed.margin_pct"] / 100.0,
+                                    params["fixed.coefficient_bits"])
     return _CACHE[key]
 
 
@@ -87,4 +88,8 @@ def meaningful_increments(params: Params, name: str) -> dict[str, float]:
 
 def explain(params: Params, name: str, evidence: Evidence) -> str:
     prog = fixed_program(params, name, evidence)
-    return explain_text(prog, check_increments(prog, meaningful_increments(params, name)))
+    text = explain_text(prog, check_increments(prog, meaningful_increments(params, name)))
+    if prog.coef_bits == 16:  # the precision it costs, against the 32-bit design
+        ref = fixed_program(params.replace({"fixed.coefficient_bits": 32}), name, evidence)
+        text += "\n" + precision_text(prog, ref)
+    return text

@@ -17,6 +17,10 @@ Operations (the semantics, shared by the generated C helpers and the Python mode
     intermediate gets a format that holds every value the operands can produce, so it never
     saturates; a state update saturates where it must, as x + delta with one saturating
     32-bit addition.
+    With ``fixed.coefficient_bits`` 16, a coefficient of a product with a node has an int16
+    raw (``Node.coef16``; 16 significant bits): the same exact product, two 16x16 MULS on a
+    Cortex-M0 instead of four (``asmcgen_mul64_c16``, which reads the field's low 16 bits as
+    a signed value).
 ``min``, ``max``, ``gt`` (comparison), ``select``
     operands aligned to the coarser frac (rounding), then compared or chosen.
 ``abs`` (saturating), ``sgn`` (-1, 0, 1 with frac 0), ``convert`` (rounding, saturating).
@@ -53,6 +57,7 @@ class Node:
     rlo: int = INT32_MIN
     rhi: int = INT32_MAX
     mag: int = 0  # sum: bound on |any partial sum| of the aligned terms
+    coef16: bool = False  # param: a 16-bit product coefficient (raw in int16, see ``lower``)
 
     def bound(self) -> float:
         """Largest |value| this node can stand for, for any state bit pattern."""
@@ -76,6 +81,7 @@ class FixedProgram:
     next_state: dict[str, str]  # state -> node id
     reset_state: dict[str, str]
     explain: list[dict[str, Any]] = field(default_factory=list)
+    coef_bits: int = 32  # significant bits of a product coefficient (fixed.coefficient_bits)
 
     def node(self, nid: str) -> Node:
         return self._index[nid]

@@ -17,8 +17,8 @@ import sympy as sp
 
 from codegen.backends.fixed.intervals import Interval
 from codegen.backends.fixed.ir import Node
-from codegen.backends.fixed.qformat import (INT32_MAX, INT32_MIN, MAX_FRAC, frac_for, quantise,
-                                            raw_shift)
+from codegen.backends.fixed.qformat import (INT32_MAX, INT32_MIN, MAX_FRAC, frac_for,
+                                            frac_for16, quantise, raw_shift)
 
 ACC_BITS = 63  # |accumulator| < 2^63 by construction (checked exactly per sum)
 # A coefficient keeps at least this many significant bits (a relative error of 2^-18 = 4e-6,
@@ -28,6 +28,11 @@ COEF_BITS = 18
 # A state update x + delta: delta is computed with up to this many more fractional bits than
 # the state before it is rounded to the state's format.
 DELTA_BITS = 8
+# fixed.coefficient_bits 16: a product coefficient is the int16 that holds the 32-bit choice's
+# upper 16 bits (its product lands on the accumulator with the helper's 2^16, unshifted),
+# unless that leaves it fewer than this many significant bits (a small term): then it takes
+# as many as an int16 holds and its product is rounded onto the accumulator.
+COEF16_BITS = 14
 
 
 def _rmul(a: Node, b: Node) -> tuple[int, int]:
@@ -46,8 +51,9 @@ class Lowering:
     """
 
     def __init__(self, params: Mapping[str, float], margin: float, prefix: str,
-                 shared: dict[tuple[str, int], "Node"]):
+                 shared: dict[tuple, "Node"], coef_bits: int = 32):
         self.params = params
+        self.coef_bits = coef_bits  # significant bits of a product coefficient: 32 or 16
         self.margin = margin
         self.nodes: list[Node] = []
         self.memo: dict[Any, str] = {}
@@ -99,6 +105,34 @@ class Lowering:
         if key not in self.memo:
             self.memo[key] = self.add(Node(self.new_id(), "param", frac, Interval(value, value),
                                            err=err, raw=raw, rlo=raw, rhi=raw))
+        return self.memo[key]
+
+    def coef16_at(self, c: str, frac: int) -> str:
+        """Free coefficient ``c`` of a product as an int16 raw (``Node.coef16``): at ``frac``
+        - 16, the upper 16 bits of the 32-bit choice ``frac``, or with the most bits an int16
+        holds where that keeps fewer than ``COEF16_BITS`` significant bits."""
+        nc = self.n(c)
+        value, name = nc.iv.lo, nc.name
+        fit = frac_for16(abs(value))
+        f16 = min(frac - 16, fit)
+        if value != 0.0 and math.log2(abs(value)) + f16 < COEF16_BITS:
+            f16 = fit
+        raw = quantise(value, f16)
+        err = abs(raw / 2.0**f16 - value)
+        if name:
+            key = (name, f16, 16)
+            if key not in self.shared:
+                self.shared[key] = Node(f"p->{name}@{f16}h", "param", f16,
+                                        Interval(value, value), err=err, name=name, raw=raw,
+                                        rlo=raw, rhi=raw, coef16=True)
+            node = self.shared[key]
+            if node.id not in self.by_id:
+                self.add(node)
+            return node.id
+        key = ("lit16", value, f16)
+        if key not in self.memo:
+            self.memo[key] = self.add(Node(self.new_id(), "param", f16, Interval(value, value),
+                                           err=err, raw=raw, rlo=raw, rhi=raw, coef16=True))
         return self.memo[key]
 
     def _fit(self, c: str, frac: int) -> str:
@@ -308,7 +342,8 @@ class Lowering:
                     p = min(frac, frac_for(v, 0.0))
                 elif bits < COEF_BITS:
                     p = min(frac_for(v, 0.0), p + math.ceil(COEF_BITS - bits))
-                c = self.coef_at(a, p)
+                c = (self.coef16_at(a, p) if self.coef_bits == 16 and x.op != "sgn"
+                     else self.coef_at(a, p))
                 resolved.append((sign, c, b))
                 native = self.n(c).frac + x.frac
                 tlo, thi = _rmul(self.n(c), x)

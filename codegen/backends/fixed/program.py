@@ -30,7 +30,7 @@ def _copied_input(expr: sp.Basic | None, state: str, input_frac: Mapping[str, in
 
 def build_program(system: DiscreteSystem, values: Mapping[str, float],
                   input_ranges: Mapping[str, Interval], envelope: Mapping[str, Interval],
-                  margin: float) -> FixedProgram:
+                  margin: float, coef_bits: int = 32) -> FixedProgram:
     coeffs = system.coefficient_values(values)
     known = {**values, **coeffs}
     ranges = state_ranges(system, values, input_ranges, envelope)
@@ -39,10 +39,10 @@ def build_program(system: DiscreteSystem, values: Mapping[str, float],
         used |= {s.name for s in e.free_symbols}
 
     pvalues = {name: v for name, v in known.items() if name in used}
-    shared: dict[tuple[str, int], Node] = {}
+    shared: dict[tuple, Node] = {}
 
     def start(prefix: str) -> Lowering:
-        return Lowering(pvalues, margin, prefix, shared)
+        return Lowering(pvalues, margin, prefix, shared, coef_bits)
 
     inputs = []
     for s in system.inputs:
@@ -121,19 +121,22 @@ def build_program(system: DiscreteSystem, values: Mapping[str, float],
     roots = [n for n in (*step_live, *reset_live)
              if n.id in (*step_roots, *reset_state.values())]
     for n in read_order(step_live) + read_order(reset_live) + roots:
-        if n.op == "param" and n.name and (n.name, n.frac) not in in_use:
-            in_use.append((n.name, n.frac))
+        key = (n.name, n.frac, 16) if n.coef16 else (n.name, n.frac)
+        if n.op == "param" and n.name and key not in in_use:
+            in_use.append(key)
     count: dict[str, int] = {}
-    for name, _ in in_use:
+    for name, *_ in in_use:
         count[name] = count.get(name, 0) + 1
     rename, params = {}, []
-    for name, frac in in_use:
-        node = shared[(name, frac)]
-        fname = name if count[name] == 1 else f"{name}_q{frac}"
+    for key in in_use:
+        name, frac = key[:2]
+        node = shared[key]
+        fname = name if count[name] == 1 else f"{name}_q{frac}" + ("_16" if node.coef16 else "")
         rename[node.id] = f"p->{fname}"
         params.append({"name": fname, "frac": frac, "raw": node.raw,
                        "param": f"-{name[4:]}" if name.startswith("neg_") else name,
-                       "value": node.iv.lo, "error": node.err})
+                       "value": node.iv.lo, "error": node.err,
+                       "bits": 16 if node.coef16 else 32})
     step_live = renamed(step_live, rename)
     reset_live = renamed(reset_live, rename)
     r = lambda nid: rename.get(nid, nid)  # noqa: E731
@@ -142,7 +145,7 @@ def build_program(system: DiscreteSystem, values: Mapping[str, float],
     next_state = {k: r(v) for k, v in next_state.items()}
     reset_state = {k: r(v) for k, v in reset_state.items()}
     prog = FixedProgram(system.name, margin, inputs, states, params, step_live, reset_live,
-                        [], flags, next_state, reset_state)
+                        [], flags, next_state, reset_state, coef_bits=coef_bits)
     prog.index()
     for o in outputs:
         node = prog.node(o["node"])

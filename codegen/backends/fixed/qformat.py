@@ -19,6 +19,16 @@ def frac_for(mag: float, margin: float) -> int:
     return int(min(MAX_FRAC, math.floor(math.log2(INT32_MAX / m))))
 
 
+INT16_MAX = 2**15 - 1
+
+
+def frac_for16(mag: float) -> int:
+    """Most fractional bits that hold |value| <= mag in an int16 (a 16-bit coefficient)."""
+    if mag <= 0.0:
+        return 14
+    return int(min(MAX_FRAC, math.floor(math.log2(INT16_MAX / mag))))
+
+
 def quantise(value: float, frac: int) -> int:
     raw = round(value * 2.0**frac)
     if not INT32_MIN <= raw <= INT32_MAX:
