@@ -149,7 +149,7 @@ def target_summary(rows: list[dict[str, Any]], variants: Sequence[dict[str, Any]
         v = pick("cortex-m0plus", field,
                  among=[r for r in variants if r["variant"] == "coefficient-bits 16"])
         if v is not None:
-            out.append((f"M0+ fixed --coefficient-bits 16, {label} (better of -O2/-Os)",
+            out.append((f"M0+ fixed --coefficient-bits 16, {label} (better)",
                          f"{v:,.0f}"))
     stack = [(pick(c, "stack_measured_bytes", "-Os"), pick(c, "stack_measured_bytes", "-O2"))
              for c in ("cortex-m3", "cortex-m0plus")]

@@ -1,5 +1,5 @@
 # asmcgen 0.1.0: Make fragment of this drop (fixed). GENERATED -- DO NOT EDIT.
-# Inputs sha256 5b91277f11f9b4c3ffb816e73052db88b13a3bb088a7accf6f0fd7897e4e66f0.
+# Inputs sha256 782352c858b719e9e1710e72edc71254393214eec71b43bad17e6e9197292f44.
 # Regenerate with: asmcgen generate --numeric fixed --controller all --cost generated/COST.md --config parameters.toml
 #
 # Use from the project's Makefile (GNU make):

@@ -1,5 +1,5 @@
 # asmcgen 0.1.0: Make fragment of this drop (float32). GENERATED -- DO NOT EDIT.
-# Inputs sha256 30d182191775c6afe4541a289b9fa68893b862169cf54ed1cb24f4557c010cd9.
+# Inputs sha256 b6d2b4e9d7d943a28649082474233e2bc984e069611148a98467c5e9492f2988.
 # Regenerate with: asmcgen generate --numeric float32 --controller all --cost generated/COST.md --config parameters.toml
 #
 # Use from the project's Makefile (GNU make):
