@@ -16,6 +16,7 @@ UNIT_SUFFIX = re.compile(
     r"_(kg_m2|nm_s_per_rad|ohm|mwb|mm|kg_m3|kg|n_s_per_m|m_s2|m_s|deg|n_per_m|nm|s|n|rad_s|"
     r"nm_per_rad|nm_per_rad_s|um|pct|rad|n_per_lsb|lsb)$")
 UNITLESS = {"pole_pairs", "pole_arc_coefficient", "turns", "coefficient", "k_prime",
+            "coefficient_bits",
             "ripple_periods_per_rev", "encoder_counts_per_rev", "noise_seed", "discretisation",
             "adapt_rate", "ripple_scale", "inertia_scale", "damping_scale", "stiffness_scale",
             "friction_scale", "plies", "modulus_ratio", "enabled", "thickness_scale",
