@@ -145,7 +145,7 @@ def target_summary(rows: list[dict[str, Any]], variants: Sequence[dict[str, Any]
         if v is not None:
             out.append((label, f"{v:,.0f}"))
     for label, field in (("instructions mean", "instructions_mean"),
-                         ("cycles mean at 0 wait states", "cycles_mean")):
+                         ("cycles mean at 0 WS", "cycles_mean")):
         v = pick("cortex-m0plus", field,
                  among=[r for r in variants if r["variant"] == "coefficient-bits 16"])
         if v is not None:

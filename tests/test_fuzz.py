@@ -108,6 +108,7 @@ def test_fuzz_finds_planted_bugs(plant, sanitizers, drops, params, tmp_path):
 HELPERS_CDEF = """
 int32_t w_sat32(int64_t x);
 int64_t w_rsr64(int64_t x, unsigned s);
+int32_t w_rsr64_hi(int64_t x);
 int64_t w_lsl64(int64_t x, unsigned s);
 int32_t w_lsl_sat32(int32_t x, unsigned s);
 int32_t w_clamp_i32(int32_t x, int32_t lo, int32_t hi);
@@ -133,6 +134,7 @@ HELPERS_SRC = """
 #include "asmcgen_fixed.h"
 int32_t w_sat32(int64_t x) { return asmcgen_sat32(x); }
 int64_t w_rsr64(int64_t x, unsigned s) { return asmcgen_rsr64(x, s); }
+int32_t w_rsr64_hi(int64_t x) { return asmcgen_rsr64_hi(x); }
 int64_t w_lsl64(int64_t x, unsigned s) { return asmcgen_lsl64(x, s); }
 int32_t w_lsl_sat32(int32_t x, unsigned s) { return asmcgen_lsl_sat32(x, s); }
 int32_t w_clamp_i32(int32_t x, int32_t lo, int32_t hi) { return asmcgen_clamp_i32(x, lo, hi); }
@@ -154,6 +156,7 @@ int64_t w_asr64_words(int64_t x, unsigned n) { return asmcgen_asr64_words(x, n);
 #define ASMCGEN_MUL64_HALVES
 #define asmcgen_sat32 h_sat32
 #define asmcgen_rsr64 h_rsr64
+#define asmcgen_rsr64_hi h_rsr64_hi
 #define asmcgen_rsr32 h_rsr32
 #define asmcgen_mul64 h_mul64
 #define asmcgen_mul64_c16 h_mul64_c16
@@ -240,6 +243,17 @@ def test_rsr64(helpers, x, s):
     got = helpers.w_rsr64(x, s)
     assert got == rshift_round(x, s) == align(x, s, 0)
     assert got == math.floor(Fraction(x, 2**s) + Fraction(1, 2))
+
+
+@HYP
+@given(x=st.integers(INT32_MIN * 2**32 - 2**31, INT32_MAX * 2**32 + 2**31 - 1))
+@example(x=INT32_MIN * 2**32 - 2**31)  # rounds to INT32_MIN
+@example(x=INT32_MAX * 2**32 + 2**31 - 1)  # rounds to INT32_MAX
+@example(x=-(2**31))  # -1/2 rounds to 0
+@example(x=2**31)  # 1/2 rounds to 1
+def test_rsr64_hi(helpers, x):
+    """The high word rounded (ties toward +infinity), for every x whose result fits int32."""
+    assert helpers.w_rsr64_hi(x) == rshift_round(x, 32) == math.floor(Fraction(x, 2**32) + Fraction(1, 2))
 
 
 @HYP

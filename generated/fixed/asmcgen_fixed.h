@@ -66,6 +66,16 @@ static inline int64_t asmcgen_rsr64(int64_t x, unsigned s)
     return asmcgen_asr64(x + ((int64_t)1 << (s - 1u)), s);
 }
 
+/** The same rounding by 2^32 for an x whose rounded value fits an int32 (the generator
+ *  emits it only where its range analysis shows that): floor(x / 2^32 + 1/2), the high word
+ *  plus the top bit of the low word (x = hi * 2^32 + lo, lo unsigned: lo + 2^31 carries
+ *  exactly when lo >= 2^31). Scaling and overflow: none under that condition (then the high
+ *  word plus that bit cannot overflow); one shift and one addition, no 64-bit one. */
+static inline int32_t asmcgen_rsr64_hi(int64_t x)
+{
+    return (int32_t)asmcgen_asr64(x, 32u) + (int32_t)((uint32_t)((uint64_t)x & 0xFFFFFFFFu) >> 31);
+}
+
 /** The same rounding right shift on 32 bits, 1 <= s <= 31: floor(x / 2^s + 1/2).
  *  Scaling and overflow: none for any int32 x; computed as floor(x / 2^s) plus the bit just
  *  below the cut, so nothing is added before the shift that could overflow. */

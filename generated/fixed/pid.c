@@ -65,7 +65,7 @@ void pid_reset(pid_state_t *st, const pid_input_t *in)
     const int32_t r6 = 0;
     const int32_t r7 = 0;
     const int32_t r8 = 0;
-    const int32_t r13 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->lead_over_2pi, in_force)), 32); /* in range by construction */
+    const int32_t r13 = asmcgen_rsr64_hi(asmcgen_mul64(p->lead_over_2pi, in_force)); /* in range by construction */
     st->pf_pos = r4;
     st->pf_vel = in_omega;
     st->pf_acc = r6;
@@ -125,7 +125,7 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     const int32_t t24 = asmcgen_rsr32_small(in_omega, 1);
     const int32_t t25 = t23 - t24;
     const int32_t t32 = asmcgen_rsr32(st->xi, 7);
-    const int32_t t33 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t32, 32) + asmcgen_mul64(p->kd, t25) + asmcgen_mul64(p->kp, t21)), 32); /* in range by construction */
+    const int32_t t33 = asmcgen_rsr64_hi(asmcgen_lsl64((int64_t)t32, 32) + asmcgen_mul64(p->kd, t25) + asmcgen_mul64(p->kp, t21)); /* in range by construction */
     const int32_t t34 = asmcgen_rsr32_small(in_force, 1);
     const int32_t t35 = asmcgen_rsr32_small(in_force_ref, 1);
     const int32_t t36 = t34 - t35;
@@ -157,17 +157,17 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     const int32_t t73 = t43 ? t72 : t71;
     out->torque = t73;
     const int32_t t90 = -266794;
-    const int32_t t92 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t90, st->pf_pos) + asmcgen_mul64(p->c2, st->pf_acc) + asmcgen_mul64(p->c3, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c4, in_force_ref), 1)), 32); /* in range by construction */
+    const int32_t t92 = asmcgen_rsr64_hi(asmcgen_mul64(t90, st->pf_pos) + asmcgen_mul64(p->c2, st->pf_acc) + asmcgen_mul64(p->c3, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c4, in_force_ref), 1)); /* in range by construction */
     const int32_t t93 = asmcgen_rsr32_small(t92, 5);
     const int32_t t94 = asmcgen_add_sat32(st->pf_pos, t93);
     const int32_t t95 = t43 ? st->pf_pos : t94;
     const int32_t t115 = -40152465;
-    const int32_t t118 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t115, st->pf_vel) + asmcgen_mul64(p->c6, st->pf_acc) + asmcgen_mul64(p->c8, in_force_ref) + asmcgen_mul64(p->neg_c7, st->pf_pos)), 32); /* in range by construction */
+    const int32_t t118 = asmcgen_rsr64_hi(asmcgen_mul64(t115, st->pf_vel) + asmcgen_mul64(p->c6, st->pf_acc) + asmcgen_mul64(p->c8, in_force_ref) + asmcgen_mul64(p->neg_c7, st->pf_pos)); /* in range by construction */
     const int32_t t119 = asmcgen_rsr32_small(t118, 4);
     const int32_t t120 = asmcgen_add_sat32(st->pf_vel, t119);
     const int32_t t121 = t43 ? st->pf_vel : t120;
     const int32_t t143 = -1010514823;
-    const int32_t t146 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c12, in_force_ref) + asmcgen_mul64(t143, st->pf_acc) + asmcgen_mul64(p->neg_c10, st->pf_vel) + asmcgen_mul64(p->neg_c11, st->pf_pos)), 32); /* in range by construction */
+    const int32_t t146 = asmcgen_rsr64_hi(asmcgen_mul64(p->c12, in_force_ref) + asmcgen_mul64(t143, st->pf_acc) + asmcgen_mul64(p->neg_c10, st->pf_vel) + asmcgen_mul64(p->neg_c11, st->pf_pos)); /* in range by construction */
     st->pf_vel = t121;
     const int32_t t147 = asmcgen_rsr32_small(t146, 2);
     const int32_t t148 = asmcgen_add_sat32(st->pf_acc, t147);
@@ -177,7 +177,7 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     const int32_t t155 = 0;
     const int32_t t156 = asmcgen_max_i32(t155, st->pf_pos);
     st->pf_pos = t95;
-    const int32_t t168 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c13, t156) + asmcgen_mul64(p->neg_c14, in_force)), 32); /* in range by construction */
+    const int32_t t168 = asmcgen_rsr64_hi(asmcgen_mul64(p->c13, t156) + asmcgen_mul64(p->neg_c14, in_force)); /* in range by construction */
     const int32_t t169 = asmcgen_rsr32_small(t168, 2);
     const int32_t t170 = asmcgen_add_sat32(st->trim, t169);
     const int32_t t171 = asmcgen_max_i32(t153, t170);
@@ -196,7 +196,7 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     const int32_t t186 = asmcgen_max_i32(t179, t185);
     const int32_t t187 = asmcgen_min_i32(p->dev_samples, t186);
     st->dev_count = t187;
-    const int32_t t193 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c15, t21)), 32); /* in range by construction */
+    const int32_t t193 = asmcgen_rsr64_hi(asmcgen_mul64(p->c15, t21)); /* in range by construction */
     const int32_t t194 = asmcgen_add_sat32(st->xi, t193);
     const bool t195 = t43 || t60;
     const int32_t t196 = t195 ? st->xi : t194;

@@ -67,7 +67,7 @@ void pid_ff_reset(pid_ff_state_t *st, const pid_ff_input_t *in)
     const int32_t r6 = 0;
     const int32_t r7 = 0;
     const int32_t r8 = 0;
-    const int32_t r13 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->lead_over_2pi, in_force)), 32); /* in range by construction */
+    const int32_t r13 = asmcgen_rsr64_hi(asmcgen_mul64(p->lead_over_2pi, in_force)); /* in range by construction */
     st->pf_pos = r4;
     st->pf_vel = in_omega;
     st->pf_acc = r6;
@@ -124,7 +124,7 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
     const int32_t t21 = - t20 + t16 + t17;
     out->error = t21;
     const int32_t t38 = asmcgen_rsr32(st->xi, 7);
-    const int32_t t39 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t38, 32) + asmcgen_mul64(p->c0, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_mul64(p->kp, t21) + asmcgen_mul64(p->neg_kd, in_omega)), 32); /* in range by construction */
+    const int32_t t39 = asmcgen_rsr64_hi(asmcgen_lsl64((int64_t)t38, 32) + asmcgen_mul64(p->c0, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_mul64(p->kp, t21) + asmcgen_mul64(p->neg_kd, in_omega)); /* in range by construction */
     const int32_t t40 = asmcgen_rsr32_small(in_force, 1);
     const int32_t t41 = asmcgen_rsr32_small(in_force_ref, 1);
     const int32_t t42 = t40 - t41;
@@ -156,17 +156,17 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
     const int32_t t79 = t49 ? t78 : t77;
     out->torque = t79;
     const int32_t t96 = -266794;
-    const int32_t t98 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t96, st->pf_pos) + asmcgen_mul64(p->c3, st->pf_acc) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c5, in_force_ref), 1)), 32); /* in range by construction */
+    const int32_t t98 = asmcgen_rsr64_hi(asmcgen_mul64(t96, st->pf_pos) + asmcgen_mul64(p->c3, st->pf_acc) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c5, in_force_ref), 1)); /* in range by construction */
     const int32_t t99 = asmcgen_rsr32_small(t98, 5);
     const int32_t t100 = asmcgen_add_sat32(st->pf_pos, t99);
     const int32_t t101 = t49 ? st->pf_pos : t100;
     const int32_t t121 = -40152465;
-    const int32_t t124 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t121, st->pf_vel) + asmcgen_mul64(p->c7, st->pf_acc) + asmcgen_mul64(p->c9, in_force_ref) + asmcgen_mul64(p->neg_c8, st->pf_pos)), 32); /* in range by construction */
+    const int32_t t124 = asmcgen_rsr64_hi(asmcgen_mul64(t121, st->pf_vel) + asmcgen_mul64(p->c7, st->pf_acc) + asmcgen_mul64(p->c9, in_force_ref) + asmcgen_mul64(p->neg_c8, st->pf_pos)); /* in range by construction */
     const int32_t t125 = asmcgen_rsr32_small(t124, 4);
     const int32_t t126 = asmcgen_add_sat32(st->pf_vel, t125);
     const int32_t t127 = t49 ? st->pf_vel : t126;
     const int32_t t148 = -1010514823;
-    const int32_t t152 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t148, st->pf_acc) + asmcgen_mul64(p->c13, in_force_ref) + asmcgen_mul64(p->neg_c11, st->pf_vel) + asmcgen_mul64(p->neg_c12, st->pf_pos)), 32); /* in range by construction */
+    const int32_t t152 = asmcgen_rsr64_hi(asmcgen_mul64(t148, st->pf_acc) + asmcgen_mul64(p->c13, in_force_ref) + asmcgen_mul64(p->neg_c11, st->pf_vel) + asmcgen_mul64(p->neg_c12, st->pf_pos)); /* in range by construction */
     st->pf_vel = t127;
     const int32_t t153 = asmcgen_rsr32_small(t152, 2);
     const int32_t t154 = asmcgen_add_sat32(st->pf_acc, t153);
@@ -176,7 +176,7 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
     const int32_t t161 = 0;
     const int32_t t162 = asmcgen_max_i32(t161, st->pf_pos);
     st->pf_pos = t101;
-    const int32_t t174 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c14, t162) + asmcgen_mul64(p->neg_c15, in_force)), 32); /* in range by construction */
+    const int32_t t174 = asmcgen_rsr64_hi(asmcgen_mul64(p->c14, t162) + asmcgen_mul64(p->neg_c15, in_force)); /* in range by construction */
     const int32_t t175 = asmcgen_rsr32_small(t174, 2);
     const int32_t t176 = asmcgen_add_sat32(st->trim, t175);
     const int32_t t177 = asmcgen_max_i32(t159, t176);
@@ -195,7 +195,7 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
     const int32_t t192 = asmcgen_max_i32(t185, t191);
     const int32_t t193 = asmcgen_min_i32(p->dev_samples, t192);
     st->dev_count = t193;
-    const int32_t t199 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c16, t21)), 32); /* in range by construction */
+    const int32_t t199 = asmcgen_rsr64_hi(asmcgen_mul64(p->c16, t21)); /* in range by construction */
     const int32_t t200 = asmcgen_add_sat32(st->xi, t199);
     const bool t201 = t49 || t66;
     const int32_t t202 = t201 ? st->xi : t200;

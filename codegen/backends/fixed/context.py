@@ -91,6 +91,8 @@ def _sum_statement(n: Node, g) -> str:
     value = _align64("(" + acc + ")", n.acc_frac, n.frac)
     if n.sat:
         return f"const int32_t {n.id} = asmcgen_sat32({value});"
+    if n.acc_frac - n.frac == 32:  # the high word, rounded: no 64-bit addition
+        return f"const int32_t {n.id} = asmcgen_rsr64_hi({acc}); /* in range by construction */"
     return f"const int32_t {n.id} = (int32_t){value}; /* in range by construction */"
 
 
