@@ -246,13 +246,14 @@ def test_rsr64(helpers, x, s):
 
 
 @HYP
-@given(x=st.integers(INT32_MIN * 2**32 - 2**31, INT32_MAX * 2**32 + 2**31 - 1))
-@example(x=INT32_MIN * 2**32 - 2**31)  # rounds to INT32_MIN
+@given(x=st.integers(INT64_MIN, INT32_MAX * 2**32 + 2**31 - 1))
+@example(x=INT64_MIN)  # INT32_MIN
 @example(x=INT32_MAX * 2**32 + 2**31 - 1)  # rounds to INT32_MAX
 @example(x=-(2**31))  # -1/2 rounds to 0
 @example(x=2**31)  # 1/2 rounds to 1
 def test_rsr64_hi(helpers, x):
-    """The high word rounded (ties toward +infinity), for every x whose result fits int32."""
+    """The high word rounded (ties toward +infinity), for every int64 x whose result fits
+    int32 (every x below 2^63 - 2^31: the high word of an int64 always fits)."""
     assert helpers.w_rsr64_hi(x) == rshift_round(x, 32) == math.floor(Fraction(x, 2**32) + Fraction(1, 2))
 
 
