@@ -87,52 +87,41 @@ class Lowering:
 
     def coef_at(self, c: str, frac: int) -> str:
         """Free coefficient ``c`` quantised with ``frac`` fractional bits (it must fit)."""
-        nc = self.n(c)
-        value, name = nc.iv.lo, nc.name
-        frac = min(frac, MAX_FRAC)
-        raw = quantise(value, frac)
-        err = abs(raw / 2.0**frac - value)
-        if name:
-            key = (name, frac)
-            if key not in self.shared:
-                self.shared[key] = Node(f"p->{name}@{frac}", "param", frac, Interval(value, value),
-                                        err=err, name=name, raw=raw, rlo=raw, rhi=raw)
-            node = self.shared[key]
-            if node.id not in self.by_id:
-                self.add(node)
-            return node.id
-        key = ("lit", value, frac)
-        if key not in self.memo:
-            self.memo[key] = self.add(Node(self.new_id(), "param", frac, Interval(value, value),
-                                           err=err, raw=raw, rlo=raw, rhi=raw))
-        return self.memo[key]
+        return self._param(self.n(c), min(frac, MAX_FRAC), coef16=False)
 
     def coef16_at(self, c: str, frac: int) -> str:
         """Free coefficient ``c`` of a product as an int16 raw (``Node.coef16``): at ``frac``
         - 16, the upper 16 bits of the 32-bit choice ``frac``, or with the most bits an int16
         holds where that keeps fewer than ``COEF16_BITS`` significant bits."""
-        nc = self.n(c)
-        value, name = nc.iv.lo, nc.name
+        value = self.n(c).iv.lo
         fit = frac_for16(abs(value))
         f16 = min(frac - 16, fit)
         if value != 0.0 and math.log2(abs(value)) + f16 < COEF16_BITS:
             f16 = fit
-        raw = quantise(value, f16)
-        err = abs(raw / 2.0**f16 - value)
+        return self._param(self.n(c), f16, coef16=True)
+
+    def _param(self, nc: Node, frac: int, coef16: bool) -> str:
+        """The constant node of coefficient ``nc`` at ``frac``: a named parameter is one node
+        per (name, format) shared by the step and the reset (a struct field), a literal one
+        per value and format."""
+        value, name = nc.iv.lo, nc.name
+        raw = quantise(value, frac)
+        err = abs(raw / 2.0**frac - value)
+        tag = (16,) if coef16 else ()
         if name:
-            key = (name, f16, 16)
+            key = (name, frac, *tag)
             if key not in self.shared:
-                self.shared[key] = Node(f"p->{name}@{f16}h", "param", f16,
-                                        Interval(value, value), err=err, name=name, raw=raw,
-                                        rlo=raw, rhi=raw, coef16=True)
+                self.shared[key] = Node(f"p->{name}@{frac}{'h' if coef16 else ''}", "param",
+                                        frac, Interval(value, value), err=err, name=name,
+                                        raw=raw, rlo=raw, rhi=raw, coef16=coef16)
             node = self.shared[key]
             if node.id not in self.by_id:
                 self.add(node)
             return node.id
-        key = ("lit16", value, f16)
+        key = ("lit16" if coef16 else "lit", value, frac)
         if key not in self.memo:
-            self.memo[key] = self.add(Node(self.new_id(), "param", f16, Interval(value, value),
-                                           err=err, raw=raw, rlo=raw, rhi=raw, coef16=True))
+            self.memo[key] = self.add(Node(self.new_id(), "param", frac, Interval(value, value),
+                                           err=err, raw=raw, rlo=raw, rhi=raw, coef16=coef16))
         return self.memo[key]
 
     def _fit(self, c: str, frac: int) -> str:
