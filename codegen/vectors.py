@@ -176,9 +176,14 @@ def _reference_case(ctrl, inputs, state, source, label="") -> Case:
 
 
 def golden_cases(params: Params, name: str, unit_roundoff: float, evidence: Evidence,
-                 n_loop: int = 300, n_random: int = 200) -> tuple[list[Case], int]:
+                 n_loop: int = 300, n_random: int = 200,
+                 to_type=float) -> tuple[list[Case], int]:
     """Cases for one controller, and how many candidates were left out as ambiguous for a type
-    of this unit roundoff (the back end's). ``evidence`` runs the reference in the loop."""
+    of this unit roundoff (the back end's). ``evidence`` runs the reference in the loop.
+    ``to_type`` rounds a value to the drop's type: a closed-loop sample is rounded to it before
+    the reference steps, so the expected outputs are those of the values the table holds, and
+    do not depend on the last bits of the simulated plant (whose libm and numpy SIMD paths
+    differ between machines)."""
     system = system_for(params, name)
     check = ambiguity_check(system, param_values(name, params))
     limit = SWITCH_MARGIN_ULPS * unit_roundoff
@@ -191,6 +196,8 @@ def golden_cases(params: Params, name: str, unit_roundoff: float, evidence: Evid
     for inputs, state in recorded[::stride]:
         if len([c for c in cases if c.source == "closed-loop"]) >= n_loop:
             break
+        inputs = {k: to_type(v) for k, v in inputs.items()}
+        state = {k: to_type(v) for k, v in state.items()}
         if check.margin(inputs, state) < limit:
             skipped += 1
             continue

@@ -23,7 +23,7 @@ from firmware_sim.scenarios import build_scenario
 LOOP_STEPS = 1501
 
 
-def _scenario(params: Params, scenario: str):
+def loop_scenario(params: Params, scenario: str):
     """The scenario, cut to ``LOOP_STEPS`` samples."""
     sc = build_scenario(scenario, params)
     ts = params["controller.sample_time_s"]
@@ -61,7 +61,7 @@ class ClosedLoopEvidence:
                                   "force": force}, self.ctrl.get_state()))
                 return self.ctrl.step(theta, omega, force_ref, force)
 
-        simulate(params, _scenario(params, scenario), name,
+        simulate(params, loop_scenario(params, scenario), name,
                  make=lambda n, p: Recorder(make_controller(n, p)))
         return recorded
 

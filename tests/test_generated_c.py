@@ -46,6 +46,29 @@ def test_committed_drop_has_no_drift(drops, numeric):
         assert (committed / name).read_bytes() == (drops[numeric] / name).read_bytes(), name
 
 
+# What differs between machines below the generator: glibc's libm picks FMA variants of sin,
+# exp and tanh by CPU, numpy has SIMD paths per CPU feature level, OpenBLAS picks kernels per
+# core. Switched off here, each must leave the drop unchanged (the committed drop is made on
+# one machine and checked on another).
+OTHER_MACHINE = {"GLIBC_TUNABLES": "glibc.cpu.hwcaps=-AVX2,-FMA,-FMA4,-AVX512F",
+                 "NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4",
+                 "OPENBLAS_CORETYPE": "Prescott"}
+
+
+@pytest.mark.parametrize("numeric", ["float32", "fixed"])
+def test_drop_does_not_depend_on_the_cpu_paths_of_libm_numpy_and_blas(tmp_path, numeric):
+    files = []
+    for label, extra in (("here", {}), ("other", OTHER_MACHINE)):
+        out = tmp_path / label
+        env = {**os.environ, **extra}
+        run = subprocess.run([sys.executable, "-m", "asmcgen", "generate", "--numeric", numeric,
+                              "--controller", "smc,asmc_dob", "--out", str(out)], env=env,
+                             capture_output=True, text=True)
+        assert run.returncode == 0, run.stderr
+        files.append({p.name: p.read_bytes() for p in out.iterdir()})
+    assert files[0] and files[0] == files[1]
+
+
 def test_byte_identical_across_hash_seeds(tmp_path):
     outs = []
     for seed in ("0", "12345"):

@@ -129,7 +129,8 @@ class FloatBackend(Backend):
             system = system_for(params, name)
             values = param_values(name, params)
             ctx = controller_context(system, values, self, input_ranges(params))
-            cases, skipped = golden_cases(params, name, self.unit_roundoff, evidence)
+            cases, skipped = golden_cases(params, name, self.unit_roundoff, evidence,
+                                          to_type=self.to_type)
             table = vector_table([o["local"][2:] for o in ctx["outputs"]],
                                  [s["name"] for s in ctx["states"]], cases, self.vector_rtol)
 
@@ -181,7 +182,7 @@ class FloatBackend(Backend):
     def vector_cases(self, params, name: str, evidence) -> list[dict[str, list]]:
         from codegen.vectors import golden_cases
 
-        cases, _ = golden_cases(params, name, self.unit_roundoff, evidence)
+        cases, _ = golden_cases(params, name, self.unit_roundoff, evidence, to_type=self.to_type)
         return [{"state": list(c.state.values()),
                  "inputs": [c.inputs[k] for k in ("theta", "omega", "force_ref", "force")]}
                 for c in cases]

@@ -14,10 +14,10 @@ Order in one step (the same in every implementation):
 from __future__ import annotations
 
 import math
+from fractions import Fraction
 from dataclasses import dataclass, replace
 from typing import Mapping
 
-import numpy as np
 
 from codegen.params import Params
 from codegen.status import (STATUS_ENCODER_FAULT, STATUS_FORCE_DEVIATION, STATUS_INPUT_FAULT,
@@ -67,18 +67,43 @@ def _sign(x: float) -> float:
     return 0.0 if x == 0.0 else math.copysign(1.0, x)
 
 
+def _solve_exact(a: list[list[Fraction]], b: list[list[Fraction]]) -> list[list[Fraction]]:
+    """X with a X = b, by Gauss-Jordan elimination in exact rational arithmetic."""
+    n = len(a)
+    m = [list(a[i]) + list(b[i]) for i in range(n)]
+    for col in range(n):
+        piv = next(r for r in range(col, n) if m[r][col] != 0)
+        m[col], m[piv] = m[piv], m[col]
+        inv = 1 / m[col][col]
+        m[col] = [v * inv for v in m[col]]
+        for r in range(n):
+            if r != col and m[r][col] != 0:
+                f = m[r][col]
+                m[r] = [v - f * p for v, p in zip(m[r], m[col])]
+    return [row[n:] for row in m]
+
+
 class Prefilter:
     """Triple pole at -wn from theta_ref to theta_d; state (theta_d, theta_d', theta_d'')."""
 
     def __init__(self, wn: float, ts: float, method: str):
-        ac = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-wn**3, -3 * wn**2, -3 * wn]])
-        bc = np.array([0.0, 0.0, wn**3])
-        eye = np.eye(3)
+        # Exact rational arithmetic on the float parameters, rounded once: the coefficients
+        # are correctly rounded and the same on every machine (a BLAS/LAPACK inverse picks
+        # CPU-specific kernels, whose last bits would reach the golden vectors).
+        w, t = Fraction(wn), Fraction(ts)
+        ac = [[Fraction(0), Fraction(1), Fraction(0)], [Fraction(0), Fraction(0), Fraction(1)],
+              [-w**3, -3 * w**2, -3 * w]]
+        bc = [Fraction(0), Fraction(0), w**3]
+        eye = [[Fraction(int(i == j)) for j in range(3)] for i in range(3)]
         if method == "euler":
-            ad, bd = eye + ts * ac, ts * bc
+            ad = [[eye[i][j] + t * ac[i][j] for j in range(3)] for i in range(3)]
+            bd = [t * b for b in bc]
         elif method == "tustin":  # trapezoid on the state, input held over the sample
-            m = np.linalg.inv(eye - 0.5 * ts * ac)
-            ad, bd = m @ (eye + 0.5 * ts * ac), ts * (m @ bc)
+            h = t / 2
+            lhs = [[eye[i][j] - h * ac[i][j] for j in range(3)] for i in range(3)]
+            rhs = [[eye[i][j] + h * ac[i][j] for j in range(3)] + [t * bc[i]] for i in range(3)]
+            sol = _solve_exact(lhs, rhs)
+            ad, bd = [row[:3] for row in sol], [row[3] for row in sol]
         else:
             raise ValueError(f"discretisation '{method}': expected euler or tustin")
         self.ad = tuple(tuple(float(v) for v in row) for row in ad)
