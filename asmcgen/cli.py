@@ -16,6 +16,7 @@ from codegen import __version__, controllers
 from codegen.backends import BACKENDS, BackendError, get_backend
 from codegen.controllers import ControllerError
 from codegen.errors import GenerateError
+from codegen.generate import PARAMS_BINDINGS
 from codegen.files import atomic_write
 from codegen.params import ConfigError, Params, load_params
 
@@ -243,7 +244,8 @@ def cmd_generate(args: argparse.Namespace) -> int:
                 print()
         cost = read_cost_table(Path(args.cost), params) if args.cost else None
         files = generate(params, args.numeric, _controllers(args), out,
-                         schedule=args.schedule, cost=cost, cost_file=args.cost)
+                         schedule=args.schedule, cost=cost, cost_file=args.cost,
+                         params_binding=args.params)
     except (GenerateError, BackendError) as exc:
         raise UserError(str(exc)) from None
     size = sum(len(t.encode()) for t in files.values())
@@ -337,14 +339,22 @@ def _bench(args: argparse.Namespace) -> int:
     _refuse(params, _controllers(args))  # it builds drops (each type: the generator's check)
     doc: dict = {"parameters_sha256": params.sha256()}
     if not args.host_only:
+        bindings = PARAMS_BINDINGS if args.params == "both" else (args.params,)
+        if args.cost_md and "runtime" not in bindings:
+            raise UserError("bench --cost-md: the cost table is of the runtime-parameter "
+                            "drops: expected --params runtime or both")
+        rows = []
         with tempfile.TemporaryDirectory(prefix="asmcgen-bench-") as tmp:
-            drops = bench.generate_drops(params, Path(tmp))
-            rows = bench.target_costs(params, drops, Path(tmp), _controllers(args))
+            for binding in bindings:
+                work = Path(tmp) / binding
+                drops = bench.generate_drops(params, work, binding)
+                rows += bench.target_costs(params, drops, work, _controllers(args), binding)
         doc["targets"] = rows
         print(bench.table_text(rows))
         if args.cost_md:
+            runtime = [r for r in rows if r["params"] == "runtime"]
             atomic_write(Path(args.cost_md),
-                         cost_markdown(rows, params["controller.sample_time_s"],
+                         cost_markdown(runtime, params["controller.sample_time_s"],
                                        params.sha256()).encode())
             print(f"cost table: {args.cost_md}")
     if not args.targets_only:
@@ -516,6 +526,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="put the measured cost of the drop's controllers (the table `asmcgen "
                         "bench --cost-md FILE` wrote for the same parameters, e.g. "
                         "generated/COST.md) into the drop's README")
+    g.add_argument("--params", choices=PARAMS_BINDINGS, default=PARAMS_BINDINGS[0],
+                   help="runtime (default): the step reads the parameter struct given to init, "
+                        "which commissioning may change; const: the default values bound at "
+                        "compile time (the compiler folds them; the struct given to init is "
+                        "not read)")
     _add_controller_args(g)
     g.add_argument("--out", metavar="DIR",
                    help="output folder (default: generated/<numeric>); an existing folder is "
@@ -542,6 +557,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--cost-md", metavar="FILE",
                    help="also write the target table as Markdown (generated/COST.md is the "
                         "committed one)")
+    b.add_argument("--params", choices=(*PARAMS_BINDINGS, "both"), default=PARAMS_BINDINGS[0],
+                   help="the drops' parameter binding (see generate --params; default "
+                        "runtime); both: measure each (--cost-md takes the runtime rows)")
     b.add_argument("--targets-only", action="store_true", help="skip the host throughput")
     b.add_argument("--host-only", action="store_true", help="skip the cross builds")
     b.set_defaults(func=cmd_bench)

@@ -13,6 +13,7 @@ from typing import Any, Mapping
 import sympy as sp
 
 from codegen.discrete import DiscreteSystem, selected_symbols
+from codegen.flow import Block, Known, plan
 from codegen.status import FLAG_MACROS
 
 C_IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
@@ -114,6 +115,8 @@ def controller_context(system: DiscreteSystem, param_values: Mapping[str, float]
         locals_.append({"ctype": local_type, "name": check_identifier(sym.name, "local"),
                         "expr": text})
 
+    flow = _flow_block(system, printer, {l["name"]: l["ctype"] for l in locals_})
+
     reset_printer = backend.printer({k: v for k, v in symbols.items()
                                      if not v.startswith("st->")}, name)
     ranges = {s.name: {"lo": lit(input_ranges[s.name].lo), "hi": lit(input_ranges[s.name].hi),
@@ -150,6 +153,7 @@ def controller_context(system: DiscreteSystem, param_values: Mapping[str, float]
                    for s in system.states],
         "params": params,
         "locals": locals_,
+        "flow": flow,
         # what the step stores, and the torque: the other outputs come from the present state
         # (checked when it was stored) and the clamped inputs; an update that only picks an
         # input or a state is finite whenever those are
@@ -166,3 +170,78 @@ def controller_context(system: DiscreteSystem, param_values: Mapping[str, float]
         "sample_time_s": system.sample_time_s,
         "sample_time_literal": lit(system.sample_time_s),
     }
+
+
+# -- flow structure (codegen.flow) on SymPy expressions ---------------------------------------
+def _sympy_value(k: Known) -> sp.Basic:
+    if isinstance(k.value, bool):
+        return sp.true if k.value else sp.false
+    return k.value
+
+
+def _unclamped(expr: sp.Basic, facts) -> sp.Basic:
+    """On a path where |u| > L is known false, the clamp Min(Max(u, -L), L) is u itself: for
+    |u| <= L (then L >= 0 and -L <= u <= L, -0.0 included) and for a NaN u (neither |u| > L nor
+    the clamp's comparisons hold, and the clamp returns u). The saturation test is reused."""
+    for f in facts:
+        test = f.payload
+        if f.value or not (isinstance(test, sp.core.relational.StrictGreaterThan)
+                           and isinstance(test.lhs, sp.Abs)):
+            continue
+        u, lim = test.lhs.args[0], test.rhs
+        clamps = {sp.Min(sp.Max(u, -lim, evaluate=False), lim, evaluate=False),
+                  sp.Max(sp.Min(u, lim, evaluate=False), -lim, evaluate=False)}
+        expr = expr.replace(lambda e: e in clamps, lambda e: u)
+    return expr
+
+
+def _specialise(expr: sp.Basic, known, facts):
+    subs = {s: _sympy_value(known[s.name]) for s in expr.free_symbols if s.name in known}
+    new = _unclamped(expr.xreplace(subs) if subs else expr, facts)
+    if isinstance(new, sp.logic.boolalg.BooleanAtom) or new.is_Number:
+        return Known(new)
+    if isinstance(new, sp.Symbol):
+        return Known(new, new.name)
+    return new
+
+
+def _flow_block(system: DiscreteSystem, printer, ctypes: Mapping[str, str]) -> dict[str, Any]:
+    """The step as blocks (codegen.flow) split on the law's gates, printed: statements, then
+    a split or, in a leaf, what it tests for finiteness, stores and outputs."""
+    roots = ([s.name for s in system.outputs] + [s.name for s in system.flags]
+             + [f"{s.name}_next" for s in system.states])
+    tree = plan([(s.name, e) for s, e in system.step], system.continuous.gates, roots,
+                lambda e: [s.name for s in e.free_symbols], _specialise)
+    return _printed(tree, system, printer, ctypes, {})
+
+
+def _printed(b: Block, system: DiscreteSystem, printer, ctypes, above) -> dict[str, Any]:
+    on_path = {**above, **dict(b.statements)}
+    out: dict[str, Any] = {
+        "locals": [{"ctype": ctypes[n], "name": n, "expr": printer.doprint(e)}
+                   for n, e in b.statements],
+        "gate": b.gate}
+    if b.gate is not None:
+        out["then"] = _printed(b.then, system, printer, ctypes, on_path)
+        out["else"] = _printed(b.orelse, system, printer, ctypes, on_path)
+        return out
+
+    def text(name: str) -> str:
+        v = b.values[name]
+        return printer.doprint(_sympy_value(v)) if isinstance(v, Known) else v
+
+    def computed(name: str) -> bool:  # not a constant, an input or a state, nor a selection
+        v = b.values[name]
+        local = v.reads if isinstance(v, Known) else v
+        return local in on_path and selected_symbols(on_path[local]) is None
+
+    torque = [s.name for s in system.outputs if s.name == "y_torque"]
+    nexts = [f"{s.name}_next" for s in system.states]
+    out["finite_checks"] = [text(n) for n in torque + nexts if computed(n)]
+    out["stores"] = [{"name": s.name, "value": text(f"{s.name}_next")} for s in system.states
+                     if text(f"{s.name}_next") != f"st->{s.name}"]
+    out["outputs"] = [{"name": s.name[2:] if s.name.startswith("y_") else s.name,
+                       "value": text(s.name)} for s in system.outputs]
+    out["flags"] = [{"bit": FLAG_MACROS[f.name[2:]], "value": text(f.name)}
+                    for f in system.flags if text(f.name) != "false"]
+    return out

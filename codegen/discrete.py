@@ -73,6 +73,9 @@ class ContinuousLaw:
     outputs: tuple[tuple[Signal, sp.Expr], ...]  # first: torque
     flags: tuple[tuple[Signal, sp.Basic], ...]  # boolean outputs (status bits)
     states: tuple[StateLaw, ...]
+    # flags the step branches on, in order (codegen.flow): each taken once, then a path per
+    # outcome, rather than a selection in every state it holds
+    gates: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)

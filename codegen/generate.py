@@ -55,12 +55,19 @@ EXAMPLE_HEADERS = ("example_integration.h",)
 
 
 
+# Where the step reads its parameters: "runtime", the struct given to init (commissioning
+# changes it), or "const", the default values bound at compile time (the compiler folds them).
+PARAMS_BINDINGS = ("runtime", "const")
+
+
 def inputs_sha256(params: Params, numeric: str, controllers: Sequence[str],
-                  schedule: bool = False) -> str:
+                  schedule: bool = False, params_binding: str = "runtime") -> str:
     doc = {"parameters": json.loads(params.canonical_json()), "numeric": numeric,
            "controllers": list(controllers), "generator": GENERATOR}
     if schedule:
         doc["schedule"] = True
+    if params_binding != "runtime":
+        doc["params"] = params_binding
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
 
@@ -73,7 +80,8 @@ def controller_files() -> tuple[str, ...]:
 
 
 def _command(numeric: str, controllers: Sequence[str], schedule: bool = False,
-             cost_file: str | None = None, files: Sequence[str] = ()) -> str:
+             cost_file: str | None = None, files: Sequence[str] = (),
+             params_binding: str = "runtime") -> str:
     """The command that regenerates the drop, its parameters read from the drop's own
     parameters.toml (the paths of the cost table and of controller files as given)."""
     which = "all" if tuple(controllers) == registry.names() else ",".join(controllers)
@@ -82,6 +90,8 @@ def _command(numeric: str, controllers: Sequence[str], schedule: bool = False,
         words += ["--controller-file", f]
     if schedule:
         words.append("--schedule")
+    if params_binding != "runtime":
+        words += ["--params", params_binding]
     if cost_file:
         words += ["--cost", cost_file]
     words += ["--config", PARAMETERS_FILE]
@@ -91,12 +101,17 @@ def _command(numeric: str, controllers: Sequence[str], schedule: bool = False,
 def drop_context(params: Params, numeric: str = "float32",
                  controllers: Sequence[str] | None = None, schedule: bool = False,
                  cost: Sequence[Mapping[str, str]] | None = None, *,
-                 evidence: Evidence, cost_file: str | None = None) -> dict[str, Any]:
+                 evidence: Evidence, cost_file: str | None = None,
+                 params_binding: str = "runtime") -> dict[str, Any]:
     """The plain render context of a drop. ``evidence`` runs the closed loops the golden
     vectors and the fixed-point ranges need (``firmware_sim.evidence``; codegen has no plant).
     ``cost_file``: the path (as given) of the table ``cost`` was read from, for the command
-    that regenerates the drop (``drop.command``).
+    that regenerates the drop (``drop.command``). ``params_binding``: one of
+    ``PARAMS_BINDINGS``.
     """
+    if params_binding not in PARAMS_BINDINGS:
+        raise GenerateError(f"--params '{params_binding}': expected one of "
+                            f"{', '.join(PARAMS_BINDINGS)}")
     controllers = registry.names() if controllers is None else tuple(controllers)
     ctx = _controllers_context(params, numeric, controllers, evidence)
     ctx["cost"] = cost_table.readme_rows(cost or (), numeric, controllers)
@@ -104,11 +119,13 @@ def drop_context(params: Params, numeric: str = "float32",
         ctx["schedule"] = _schedule_context(params, _backend(numeric), ctx)
     drop = ctx["drop"]
     files = controller_files()
-    drop["inputs_sha256"] = inputs_sha256(params, numeric, controllers, schedule)
-    drop["command"] = _command(numeric, controllers, schedule, cost_file, files)
+    drop["params_binding"] = params_binding
+    drop["inputs_sha256"] = inputs_sha256(params, numeric, controllers, schedule,
+                                          params_binding)
+    drop["command"] = _command(numeric, controllers, schedule, cost_file, files, params_binding)
     drop["regenerate"] = {"command": drop["command"], "config": PARAMETERS_FILE,
                           "numeric": numeric, "controllers": list(controllers),
-                          "schedule": bool(schedule),
+                          "schedule": bool(schedule), "params": params_binding,
                           "cost_file": cost_file,
                           "controller_files": list(files)}
     ctx["parameters_toml"] = params_toml(params, (
@@ -386,8 +403,10 @@ def write_drop(files: dict[str, str], out: Path) -> None:
 def generate(params: Params, numeric: str = "float32", controllers: Sequence[str] | None = None,
              out: Path | str = "generated/float32", schedule: bool = False,
              cost: Sequence[Mapping[str, str]] | None = None, *,
-             evidence: Evidence, cost_file: str | None = None) -> dict[str, str]:
+             evidence: Evidence, cost_file: str | None = None,
+             params_binding: str = "runtime") -> dict[str, str]:
     files = render_drop(drop_context(params, numeric, controllers, schedule, cost,
-                                     evidence=evidence, cost_file=cost_file))
+                                     evidence=evidence, cost_file=cost_file,
+                                     params_binding=params_binding))
     write_drop(files, Path(out))
     return files

@@ -38,7 +38,9 @@ def vector_cases(params: Params, name: str, numeric: str) -> list[dict[str, list
 
 
 def target_costs(params: Params, drops: dict[str, Path], work: Path,
-                 controllers: Sequence[str] | None = None) -> list[dict[str, Any]]:
+                 controllers: Sequence[str] | None = None,
+                 params_binding: str = "runtime") -> list[dict[str, Any]]:
+    """The target rows of ``drops`` (made with ``params_binding``: ``generate --params``)."""
     controllers = registry.names() if controllers is None else controllers
 
     ts = params["controller.sample_time_s"]
@@ -59,6 +61,7 @@ def target_costs(params: Params, drops: dict[str, Path], work: Path,
                 period_cycles = target.clock_hz * ts
                 rows.append({
                     "target": tname, "numeric": target.numeric, "opt": opt, "controller": name,
+                    "params": params_binding,
                     "instructions_mean": round(cost["mean"], 1),
                     "instructions_worst": cost["worst"],
                     "cycles_mean": round(cost["cycles_mean"], 1),
@@ -84,9 +87,9 @@ def target_costs(params: Params, drops: dict[str, Path], work: Path,
 def choose_opt(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Mark (``opt_chosen``) per core and controller the optimisation level with fewer
     worst-case cycles at the target's wait states (then fewer mean cycles; -Os on a tie)."""
-    best: dict[tuple[str, str], tuple[tuple, dict[str, Any]]] = {}
+    best: dict[tuple[str, str, str], tuple[tuple, dict[str, Any]]] = {}
     for r in rows:
-        key = (r["target"], r["controller"])
+        key = (r["target"], r["controller"], r.get("params", "runtime"))
         rank = (r["cycles_worst_ws"], r["cycles_mean_ws"], r["opt"] != "-Os")
         if key not in best or rank < best[key][0]:
             best[key] = (rank, r)
@@ -158,31 +161,37 @@ def table_text(rows: list[dict[str, Any]]) -> str:
     per core, the issue's target rows."""
     from codegen.cost_table import chosen_lines
 
-    head = (f"{'core':<14}{'numeric':<9}{'opt':<5}{'controller':<10}{'instr mean':>11}"
+    head = (f"{'core':<14}{'numeric':<9}{'opt':<5}{'controller':<10}{'params':<8}{'instr mean':>11}"
             f"{'worst':>7}{'cyc mean':>9}{'worst':>7}{'WS':>3}{'worst@WS':>9}{'ROM B':>7}"
             f"{'RAM B':>7}{'stack B':>9}{'CPU% 0WS':>9}{'@WS':>7}  chosen")
     out = [head]
     for r in rows:
         out.append(f"{r['target']:<14}{r['numeric']:<9}{r['opt']:<5}{r['controller']:<10}"
+                   f"{r.get('params', 'runtime'):<8}"
                    f"{r['instructions_mean']:>11.0f}{r['instructions_worst']:>7}"
                    f"{r['cycles_mean']:>9.0f}{r['cycles_worst']:>7}{r['wait_states']:>3}"
                    f"{r['cycles_worst_ws']:>9}{r['rom_bytes']:>7}{r['ram_bytes']:>7}"
                    f"{r['stack_measured_bytes']:>9}{r['cpu_load_0ws_pct']:>9.2f}"
                    f"{r['cpu_load_pct']:>7.2f}  {'yes' if r['opt_chosen'] else ''}")
-    out += ["", "chosen by worst-case cycles at the stated wait states:"]
-    out += [f"  {line}" for line in chosen_lines(rows)]
-    summary = target_summary(rows)
-    if summary:
-        out += ["", "issue targets (ASMC-DOB):"]
-        out += [f"  {label:<66}{value:>14}" for label, value in summary]
+    for binding in dict.fromkeys(r.get("params", "runtime") for r in rows):
+        these = [r for r in rows if r.get("params", "runtime") == binding]
+        out += ["", f"chosen by worst-case cycles at the stated wait states ({binding} "
+                "parameters):"]
+        out += [f"  {line}" for line in chosen_lines(these)]
+        summary = target_summary(these)
+        if summary:
+            out += ["", f"issue targets (ASMC-DOB, {binding} parameters):"]
+            out += [f"  {label:<66}{value:>14}" for label, value in summary]
     return "\n".join(out)
 
 
-def generate_drops(params: Params, work: Path) -> dict[str, Path]:
+def generate_drops(params: Params, work: Path,
+                   params_binding: str = "runtime") -> dict[str, Path]:
     """The drops the targets run (``firmware_sim.pil.TARGETS``), one per numeric type."""
     out = {}
     for numeric in dict.fromkeys(t.numeric for t in TARGETS.values()):
         d = work / f"drop-{numeric}"
-        write_drop(render_drop(drops.drop_context(params, numeric)), d)
+        write_drop(render_drop(drops.drop_context(params, numeric,
+                                                  params_binding=params_binding)), d)
         out[numeric] = d
     return out

@@ -19,17 +19,19 @@ from firmware_sim.evidence import EVIDENCE
 def drop_context(params: Params, numeric: str = "float32",
                  controllers: Sequence[str] | None = None, schedule: bool = False,
                  cost: Sequence[Mapping[str, str]] | None = None,
-                 cost_file: str | None = None) -> dict[str, Any]:
+                 cost_file: str | None = None, params_binding: str = "runtime") -> dict[str, Any]:
     return _generate.drop_context(params, numeric, controllers, schedule, cost,
-                                  evidence=EVIDENCE, cost_file=cost_file)
+                                  evidence=EVIDENCE, cost_file=cost_file,
+                                  params_binding=params_binding)
 
 
 def generate(params: Params, numeric: str = "float32", controllers: Sequence[str] | None = None,
              out: Path | str = "generated/float32", schedule: bool = False,
              cost: Sequence[Mapping[str, str]] | None = None,
-             cost_file: str | None = None) -> dict[str, str]:
+             cost_file: str | None = None, params_binding: str = "runtime") -> dict[str, str]:
     return _generate.generate(params, numeric, controllers, out, schedule, cost,
-                              evidence=EVIDENCE, cost_file=cost_file)
+                              evidence=EVIDENCE, cost_file=cost_file,
+                              params_binding=params_binding)
 
 
 def program(params: Params, name: str, numeric: str):

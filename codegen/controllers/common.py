@@ -204,4 +204,6 @@ def assemble(name: str, doc: str, parts, trim: bool) -> ContinuousLaw:
                     "|force_ref - force| above the band for longer than the time"), deviation),
         ),
         states=tuple(states),
+        # the encoder fault holds every state of the law, the saturation the integrators
+        gates=("y_encoder_fault", "y_saturated"),
     )

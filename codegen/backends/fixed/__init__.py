@@ -110,7 +110,8 @@ class FixedBackend(Backend):
                 check_increments(prog, meaningful_increments(params, name))
             except ValueError as exc:
                 raise BackendError(str(exc)) from None
-            ctx = fixed_controller_context(prog, system.doc, system.method, system.sample_time_s)
+            ctx = fixed_controller_context(prog, system.doc, system.method, system.sample_time_s,
+                                           system.continuous.gates)
             try:
                 ctx["sensors"] = [h.context() for h in sensor_helpers(params, ctx["inputs"])]
             except ValueError as exc:

@@ -5,6 +5,7 @@ import re
 from typing import Any
 
 from codegen.c_context import check_identifier
+from codegen.backends.fixed.flow import flow_body
 from codegen.backends.fixed.ir import FixedProgram, Node
 from codegen.backends.fixed.qformat import format_name
 from codegen.status import FLAG_MACROS
@@ -119,38 +120,8 @@ def _statement(n: Node, by_id: dict[str, Node]) -> str:
     raise ValueError(f"no C for operation {n.op}")
 
 
-def _interleaved(prog: FixedProgram, nodes: list[Node], statements: list[str]) -> list[str]:
-    """The step's statements with each output and each next state stored as early as it can
-    be: an output right after its value, a state once its next value exists and nothing reads
-    the present one any more. Fewer values stay live, so fewer are spilled to the stack."""
-    where = {n.id: i for i, n in enumerate(nodes)}
-    reads = [set(re.findall(r"\bst->(\w+)", s)) for s in statements]
-    after: dict[int, list[str]] = {}
-    last_read: dict[str, int] = {}
-    for i, r in enumerate(reads):
-        for s in r:
-            last_read[s] = i
-    for o in prog.outputs:
-        at = where.get(o["node"], -1)
-        after.setdefault(at, []).append(f"out->{o['name']} = {o['node']};")
-        m = re.match(r"st->(\w+)$", o["node"])
-        if m:
-            last_read[m.group(1)] = max(last_read.get(m.group(1), -1), at)
-    copies = any(re.match(r"st->(\w+)$", prog.next_state[s["name"]]) for s in prog.states)
-    for s in prog.states:
-        nxt = prog.next_state[s["name"]]
-        # a next value that is another state's present value itself: every store at the end
-        at = len(statements) - 1 if copies else max(where.get(nxt, -1), last_read.get(s["name"], -1))
-        after.setdefault(at, []).append(f"st->{s['name']} = {nxt};")
-    out = list(after.get(-1, []))
-    for i, text in enumerate(statements):
-        out.append(text)
-        out.extend(after.get(i, []))
-    return out
-
-
 def fixed_controller_context(prog: FixedProgram, doc: str, method: str,
-                             sample_time_s: float) -> dict[str, Any]:
+                             sample_time_s: float, gates: tuple[str, ...] = ()) -> dict[str, Any]:
     name = check_identifier(prog.name, "controller name")
     step_ids = {n.id: n for n in prog.step}
     reset_ids = {n.id: n for n in prog.reset}
@@ -159,8 +130,8 @@ def fixed_controller_context(prog: FixedProgram, doc: str, method: str,
     reset_statements = [_statement(n, reset_ids) for n in prog.reset
                         if n.op not in ("input", "state") and not (n.op == "param" and n.name)]
 
-    body = _interleaved(prog, [n for n in prog.step if n.op not in ("input", "state")
-                               and not (n.op == "param" and n.name)], statements)
+    # the flags the step branches on (codegen.flow), by their flag names
+    body = flow_body(prog, [g[2:] if g.startswith("y_") else g for g in gates], _statement)
 
     def field(d, extra=None):
         out = {"name": check_identifier(d["name"], "field"), "unit": d["unit"], "doc": d["doc"],
