@@ -22,7 +22,9 @@ def _deps(n: Node) -> list[str]:
 
 def _specialise(n: Node, known: Mapping[str, Known], facts) -> Node | Known:
     """``n`` with what the path knows: constants folded into the logic, a selection on a known
-    condition replaced by its branch (already at the selection's format), aliases renamed."""
+    condition replaced by its branch (already at the selection's format), aliases renamed.
+    (The torque clamp is not rewritten here: its lower bound is a literal, the limit a field
+    that commissioning may change, so |u| <= limit does not prove u above the literal.)"""
     def alias(x: str) -> str:
         k = known.get(x)
         return k.reads if k is not None and k.reads is not None else x
@@ -159,7 +161,8 @@ def _schedule(statements: Sequence[tuple[str, Node]], texts: Sequence[str], item
         else:
             done_items.add(("item", i))
             order.append(_item_text(items[i]))
-    return order
+    # literals only the blocks below read
+    return order + [texts[i] for name, i in literal.items() if name not in done_names]
 
 
 def flow_body(prog: FixedProgram, gates: Sequence[str],
