@@ -266,6 +266,11 @@ class Decoded:
     operands: tuple[int, ...] = ()  # unicorn ids of the source registers a timing depends on
     signed: bool = False
     it_slots: int = 0  # IT: the instructions the block covers (IT, ITT, ITTE, ...: 1-4)
+    # a load: the 32-bit words it reads, and its address as (unicorn id of the base register
+    # or None for PC, unicorn id of the index or None, index scale and shift, displacement,
+    # words below the base: LDMDB/VLDMDB)
+    load_words: int = 0
+    load_at: tuple = ()
 
 
 class Decoder:
@@ -348,9 +353,37 @@ class Decoder:
             kw["single_load"] = True
         if cls == "multiple" and writes_pc:
             cls = "load_pc"
+        kw.update(self._load(insn, regs, mems))
         return Decoded(address, insn.size, text, cls, writes_pc=writes_pc,
                        writes_sp=C.ARM_REG_SP in written, addr_regs=addr_regs, written=written,
                        **kw)
+
+
+    def _load(self, insn, regs, mems) -> dict[str, Any]:
+        """What a load reads: its words and how to find its address (the emulator counts the
+        words it reads from flash, for the wait states, from these at execution)."""
+        C = self.C
+        name = insn.mnemonic.split(".")[0].upper()
+        if not name.startswith(("LDR", "LDM", "POP", "TB", "VLDR", "VLDM", "VPOP")):
+            return {}
+        if name.startswith(("LDM", "POP", "VLDM", "VPOP")):
+            dbl = any(self.md.reg_name(r).startswith("d") for r in regs)
+            n = len(regs) - (0 if name.startswith(("POP", "VPOP")) else 1)
+            words = n * (2 if dbl else 1)
+            base = self.uc_reg.get(regs[0]) if not name.startswith(("POP", "VPOP")) else \
+                self.uc_reg[C.ARM_REG_SP]
+            return {"load_words": words,
+                    "load_at": (base, None, 1, 0, 0, words if name.endswith("DB") else 0)}
+        words = 2 if name == "LDRD" or (name == "VLDR" and self.md.reg_name(regs[0])
+                                         .startswith("d")) else 1
+        if not mems:
+            return {}
+        m = mems[0]
+        base = None if m.base == C.ARM_REG_PC else self.uc_reg.get(m.base)
+        index = self.uc_reg.get(m.index) if m.index else None
+        return {"load_words": words,
+                "load_at": (base, index, getattr(m, "scale", 1) or 1, m.disp,
+                            getattr(m, "lshift", 0) or 0, 0)}
 
 
 # -- counting -------------------------------------------------------------------------------
@@ -410,6 +443,8 @@ class CycleCounter:
                 raise ValueError(f"cycle model: '{d.text}' at {address:#x} is not an "
                                  f"instruction of {self.core}")
             self._mine[address] = d
+        if d.load_words and self._in_flash(uc, d):
+            self.count.flash_reads += d.load_words
         prev = self._prev
         self._settle(uc, address)
         if d.cls == "it":
@@ -418,6 +453,16 @@ class CycleCounter:
         if d.operands:
             self._prev_values = tuple(uc.reg_read(r) for r in d.operands)
         return prev is not None and prev.writes_sp
+
+    def _in_flash(self, uc, d: Decoded) -> bool:
+        """Whether the load ``d``, about to execute, reads flash (its address from the
+        registers now; PC-relative: the word-aligned address of the instruction + 4)."""
+        base, index, scale, disp, shift, below = d.load_at
+        addr = (d.address + 4) & ~3 if base is None else uc.reg_read(base)
+        if index is not None:
+            addr += scale * (uc.reg_read(index) << shift)
+        addr = (addr + disp - 4 * below) & 0xFFFFFFFF
+        return self.flash[0] <= addr < self.flash[1]
 
     def flash_read(self, size: int) -> None:
         self.count.flash_reads += (size + 3) // 4

@@ -178,10 +178,7 @@ class Emulator:
                 if sp < self._min_sp:
                     self._min_sp = sp
 
-        def on_flash_read(uc, access, address, size, value, data):
-            counter.flash_read(size)
-
-        self._hooks = (on_code, on_flash_read)
+        self._hooks = (on_code,)
         self._hook_handles: tuple[int, ...] = ()
 
     def address(self, symbol: str) -> int:
@@ -208,11 +205,12 @@ class Emulator:
         if count and not self._hook_handles:
             import unicorn
 
-            on_code, on_flash_read = self._hooks
-            self._hook_handles = (
-                self.uc.hook_add(unicorn.UC_HOOK_CODE, on_code),
-                self.uc.hook_add(unicorn.UC_HOOK_MEM_READ, on_flash_read, begin=FLASH,
-                                 end=FLASH + FLASH_SIZE - 1))
+            (on_code,) = self._hooks
+            # flash reads are counted from the decoded loads (CycleCounter), not with a
+            # UC_HOOK_MEM_READ: Unicorn loses the IT state when a memory hook fires on a
+            # conditional load inside an IT block and then skips the instructions after it
+            # (unicorn-engine/unicorn#2309)
+            self._hook_handles = (self.uc.hook_add(unicorn.UC_HOOK_CODE, on_code),)
         elif not count and self._hook_handles:
             for h in self._hook_handles:
                 self.uc.hook_del(h)
