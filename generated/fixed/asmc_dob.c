@@ -70,7 +70,7 @@ void asmc_dob_init(asmc_dob_state_t *st, const asmc_dob_params_t *p)
 void asmc_dob_reset(asmc_dob_state_t *st, const asmc_dob_input_t *in)
 {
     const asmc_dob_params_t *p = st->p;
-    if (p == NULL) {
+    if (st->p == NULL) {
         st->ready = false;
         return;
     }
@@ -133,8 +133,10 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
         in_force = (in_force < -209715200) ? -209715200 : 2097152000;
         status = ASMCGEN_STATUS_INPUT_RANGE;
     }
-    /* Outputs from the present state and inputs, then the next state: each output is stored
-     * once computed, each state once nothing reads its present value any more. */
+    /* Outputs from the present state and inputs, then the next state: the supervisor's
+     * decisions taken once (a fault holds the law's states: nothing to compute or store for
+     * them), then the path of the outcome; each output is stored once computed, each state
+     * once nothing reads its present value any more. */
     out->k = st->k;
     const int32_t t18 = asmcgen_rsr32(st->pf_pos, 1);
     const int32_t t19 = asmcgen_rsr32(st->trim, 4);
@@ -148,15 +150,11 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
     const int32_t t33 = asmcgen_rsr32_small(in_omega, 6);
     const int32_t t34 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t32, 32) - asmcgen_lsl64((int64_t)t33, 32) + asmcgen_mul64(p->c1, st->ie) + asmcgen_mul64(p->c2, t23)), 32); /* in range by construction */
     out->s = t34;
-    const int32_t t38 = asmcgen_sgn_i32(t34);
-    const int32_t t45 = asmcgen_rsr32(st->z, 2);
-    const int32_t t46 = asmcgen_rsr32(st->k, 9);
-    const int32_t t47 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t45, 32) + asmcgen_mul64(p->c3, t23) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_lsl64(asmcgen_mulsgn64(t46, t38), 32) + asmcgen_mul64(p->neg_c0, in_omega)), 32); /* in range by construction */
     const int32_t t48 = asmcgen_rsr32_small(in_force, 1);
     const int32_t t49 = asmcgen_rsr32_small(in_force_ref, 1);
     const int32_t t50 = t48 - t49;
     const int32_t t51 = asmcgen_abs32(t50);
-    const int32_t t52 = asmcgen_abs32(t34);
+    const bool t81 = t51 > p->dev_band;
     const int32_t t53 = asmcgen_rsr32(st->th_prev, 1);
     const int32_t t54 = t53 - t21;
     const int32_t t55 = asmcgen_abs32(t54);
@@ -170,88 +168,92 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
     const int32_t t65 = asmcgen_abs32(t64);
     const bool t68 = t65 > p->stuck_angle;
     const bool t69 = t59 && t68;
-    const bool t70 = !t58;
-    const int32_t t71 = asmcgen_abs32(t47);
-    const bool t74 = t71 > p->torque_limit;
-    const bool t75 = t70 && t74;
+    status |= t69 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u;
+    const int32_t t197 = t59 ? st->anchor : in_theta;
+    st->anchor = t197;
     const bool t78 = st->dev_count > p->c5;
-    const bool t81 = t51 > p->dev_band;
     const bool t82 = t78 && t81;
-    const int32_t t84 = -8388608;
-    const int32_t t85 = asmcgen_max_i32(t84, t47);
-    const int32_t t86 = asmcgen_min_i32(p->torque_limit, t85);
-    const int32_t t87 = 0;
-    const int32_t t88 = t58 ? t87 : t86;
-    out->torque = t88;
+    status |= t82 ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u;
     const int32_t t93 = asmcgen_rsr32(st->z, 1);
     const int32_t t94 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t93, 32) + asmcgen_mul64(p->neg_c6, in_omega)), 32); /* in range by construction */
     out->td_hat = t94;
-    const int32_t t111 = -266794;
-    const int32_t t113 = (int32_t)asmcgen_rsr64((asmcgen_rsr64(asmcgen_mul64(p->c10, in_force_ref), 1) + asmcgen_mul64(t111, st->pf_pos) + asmcgen_mul64(p->c8, st->pf_acc) + asmcgen_mul64(p->c9, st->pf_vel)), 32); /* in range by construction */
-    const int32_t t114 = asmcgen_rsr32_small(t113, 5);
-    const int32_t t115 = asmcgen_add_sat32(st->pf_pos, t114);
-    const int32_t t116 = t58 ? st->pf_pos : t115;
-    const int32_t t136 = -40152465;
-    const int32_t t139 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t136, st->pf_vel) + asmcgen_mul64(p->c12, st->pf_acc) + asmcgen_mul64(p->c14, in_force_ref) + asmcgen_mul64(p->neg_c13, st->pf_pos)), 32); /* in range by construction */
-    const int32_t t140 = asmcgen_rsr32_small(t139, 4);
-    const int32_t t141 = asmcgen_add_sat32(st->pf_vel, t140);
-    const int32_t t142 = t58 ? st->pf_vel : t141;
-    const int32_t t163 = -1010514823;
-    const int32_t t167 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t163, st->pf_acc) + asmcgen_mul64(p->c18, in_force_ref) + asmcgen_mul64(p->neg_c16, st->pf_vel) + asmcgen_mul64(p->neg_c17, st->pf_pos)), 32); /* in range by construction */
-    st->pf_vel = t142;
-    const int32_t t168 = asmcgen_rsr32_small(t167, 2);
-    const int32_t t169 = asmcgen_add_sat32(st->pf_acc, t168);
-    const int32_t t170 = t58 ? st->pf_acc : t169;
-    st->pf_acc = t170;
-    const int32_t t174 = -1288490189;
-    const int32_t t176 = 0;
-    const int32_t t177 = asmcgen_max_i32(t176, st->pf_pos);
-    st->pf_pos = t116;
-    const int32_t t189 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c19, t177) + asmcgen_mul64(p->neg_c20, in_force)), 32); /* in range by construction */
-    const int32_t t190 = asmcgen_rsr32_small(t189, 2);
-    const int32_t t191 = asmcgen_add_sat32(st->trim, t190);
-    const int32_t t192 = asmcgen_max_i32(t174, t191);
-    const int32_t t193 = asmcgen_min_i32(p->trim_max, t192);
-    const bool t194 = t58 || t69 || t75;
-    const int32_t t195 = t194 ? st->trim : t193;
-    st->trim = t195;
-    const int32_t t196 = t58 ? st->th_prev : in_theta;
-    st->th_prev = t196;
-    const int32_t t197 = t59 ? st->anchor : in_theta;
-    st->anchor = t197;
-    const int32_t t200 = 0;
     const int32_t t201 = 2097152;
     const int32_t t205 = asmcgen_add_sat32(st->dev_count, t201);
+    const int32_t t200 = 0;
     const int32_t t206 = t81 ? t205 : t200;
     const int32_t t207 = asmcgen_max_i32(t200, t206);
     const int32_t t208 = asmcgen_min_i32(p->dev_samples, t207);
     st->dev_count = t208;
-    const int32_t t214 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->Ts, t23)), 32); /* in range by construction */
-    const int32_t t215 = asmcgen_add_sat32(st->ie, t214);
-    const bool t218 = t52 > p->s_band;
-    const bool t219 = t58 || t75 || t218;
-    const int32_t t220 = t219 ? st->ie : t215;
-    st->ie = t220;
-    const int32_t t235 = -409044504;
-    const int32_t t236 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t235, st->z) + asmcgen_mul64(p->c22, t88) + asmcgen_mul64(p->c23, in_omega)), 32); /* in range by construction */
-    const int32_t t237 = asmcgen_add_sat32(st->z, t236);
-    const int32_t t238 = t58 ? st->z : t237;
-    st->z = t238;
-    const bool t244 = st->k > p->adapt_eta;
-    const int32_t t251 = 52429;
-    const int32_t t252 = t52 * 2 - t251;
-    const int32_t t253 = asmcgen_sgn_i32(t252);
-    const int32_t t255 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->adapt_rate, t52)), 32); /* in range by construction */
-    const int32_t t258 = 1073741824;
-    const int32_t t260 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->neg_leakage, st->k) + asmcgen_lsl64(asmcgen_mulsgn64(t255, t253), 35) + asmcgen_lsl64((int64_t)t258, 21)), 32); /* in range by construction */
-    const int32_t t261 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->Ts, t260)), 32); /* in range by construction */
-    const int32_t t262 = 1342;
-    const int32_t t263 = t244 ? t261 : t262;
-    const int32_t t267 = asmcgen_sat32(((int64_t)st->k + asmcgen_lsl64((int64_t)t263, 2)));
-    const int32_t t268 = asmcgen_max_i32(p->adapt_eta, t267);
-    const int32_t t269 = asmcgen_min_i32(p->gain_max, t268);
-    const bool t270 = t58 || t75;
-    const int32_t t271 = t270 ? st->k : t269;
-    st->k = t271;
-    out->status = status | (t58 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t69 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t75 ? ASMCGEN_STATUS_SATURATED : 0u) | (t82 ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
+    if (t58) {
+        const int32_t t87 = 0;
+        out->torque = t87;
+        out->status = status | ASMCGEN_STATUS_ENCODER_FAULT;
+    } else {
+        st->th_prev = in_theta;
+        const int32_t t38 = asmcgen_sgn_i32(t34);
+        const int32_t t45 = asmcgen_rsr32(st->z, 2);
+        const int32_t t46 = asmcgen_rsr32(st->k, 9);
+        const int32_t t47 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t45, 32) + asmcgen_mul64(p->c3, t23) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_lsl64(asmcgen_mulsgn64(t46, t38), 32) + asmcgen_mul64(p->neg_c0, in_omega)), 32); /* in range by construction */
+        const int32_t t71 = asmcgen_abs32(t47);
+        const bool t74 = t71 > p->torque_limit;
+        const int32_t t84 = -8388608;
+        const int32_t t85 = asmcgen_max_i32(t84, t47);
+        const int32_t t86 = asmcgen_min_i32(p->torque_limit, t85);
+        out->torque = t86;
+        const int32_t t235 = -409044504;
+        const int32_t t236 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t235, st->z) + asmcgen_mul64(p->c22, t86) + asmcgen_mul64(p->c23, in_omega)), 32); /* in range by construction */
+        const int32_t t237 = asmcgen_add_sat32(st->z, t236);
+        st->z = t237;
+        const int32_t t111 = -266794;
+        const int32_t t113 = (int32_t)asmcgen_rsr64((asmcgen_rsr64(asmcgen_mul64(p->c10, in_force_ref), 1) + asmcgen_mul64(t111, st->pf_pos) + asmcgen_mul64(p->c8, st->pf_acc) + asmcgen_mul64(p->c9, st->pf_vel)), 32); /* in range by construction */
+        const int32_t t114 = asmcgen_rsr32_small(t113, 5);
+        const int32_t t115 = asmcgen_add_sat32(st->pf_pos, t114);
+        const int32_t t136 = -40152465;
+        const int32_t t139 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t136, st->pf_vel) + asmcgen_mul64(p->c12, st->pf_acc) + asmcgen_mul64(p->c14, in_force_ref) + asmcgen_mul64(p->neg_c13, st->pf_pos)), 32); /* in range by construction */
+        const int32_t t140 = asmcgen_rsr32_small(t139, 4);
+        const int32_t t141 = asmcgen_add_sat32(st->pf_vel, t140);
+        const int32_t t163 = -1010514823;
+        const int32_t t167 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t163, st->pf_acc) + asmcgen_mul64(p->c18, in_force_ref) + asmcgen_mul64(p->neg_c16, st->pf_vel) + asmcgen_mul64(p->neg_c17, st->pf_pos)), 32); /* in range by construction */
+        st->pf_vel = t141;
+        const int32_t t168 = asmcgen_rsr32_small(t167, 2);
+        const int32_t t169 = asmcgen_add_sat32(st->pf_acc, t168);
+        st->pf_acc = t169;
+        if (t74) {
+            st->pf_pos = t115;
+            out->status = status | ASMCGEN_STATUS_SATURATED;
+        } else {
+            const int32_t t52 = asmcgen_abs32(t34);
+            const int32_t t214 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->Ts, t23)), 32); /* in range by construction */
+            const int32_t t215 = asmcgen_add_sat32(st->ie, t214);
+            const int32_t t176 = 0;
+            const int32_t t177 = asmcgen_max_i32(t176, st->pf_pos);
+            st->pf_pos = t115;
+            const int32_t t189 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c19, t177) + asmcgen_mul64(p->neg_c20, in_force)), 32); /* in range by construction */
+            const int32_t t190 = asmcgen_rsr32_small(t189, 2);
+            const int32_t t191 = asmcgen_add_sat32(st->trim, t190);
+            const int32_t t174 = -1288490189;
+            const int32_t t192 = asmcgen_max_i32(t174, t191);
+            const int32_t t193 = asmcgen_min_i32(p->trim_max, t192);
+            const int32_t t195 = t69 ? st->trim : t193;
+            st->trim = t195;
+            const bool t218 = t52 > p->s_band;
+            const int32_t t220 = t218 ? st->ie : t215;
+            st->ie = t220;
+            const bool t244 = st->k > p->adapt_eta;
+            const int32_t t251 = 52429;
+            const int32_t t252 = t52 * 2 - t251;
+            const int32_t t253 = asmcgen_sgn_i32(t252);
+            const int32_t t255 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->adapt_rate, t52)), 32); /* in range by construction */
+            const int32_t t258 = 1073741824;
+            const int32_t t260 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->neg_leakage, st->k) + asmcgen_lsl64(asmcgen_mulsgn64(t255, t253), 35) + asmcgen_lsl64((int64_t)t258, 21)), 32); /* in range by construction */
+            const int32_t t261 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->Ts, t260)), 32); /* in range by construction */
+            const int32_t t262 = 1342;
+            const int32_t t263 = t244 ? t261 : t262;
+            const int32_t t267 = asmcgen_sat32(((int64_t)st->k + asmcgen_lsl64((int64_t)t263, 2)));
+            const int32_t t268 = asmcgen_max_i32(p->adapt_eta, t267);
+            const int32_t t269 = asmcgen_min_i32(p->gain_max, t268);
+            st->k = t269;
+            out->status = status;
+        }
+    }
 }

@@ -54,7 +54,7 @@ void pid_init(pid_state_t *st, const pid_params_t *p)
 void pid_reset(pid_state_t *st, const pid_input_t *in)
 {
     const pid_params_t *p = st->p;
-    if (p == NULL) {
+    if (st->p == NULL) {
         st->ready = false;
         return;
     }
@@ -111,8 +111,10 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
         in_force = (in_force < -209715200) ? -209715200 : 2097152000;
         status = ASMCGEN_STATUS_INPUT_RANGE;
     }
-    /* Outputs from the present state and inputs, then the next state: each output is stored
-     * once computed, each state once nothing reads its present value any more. */
+    /* Outputs from the present state and inputs, then the next state: the supervisor's
+     * decisions taken once (a fault holds the law's states: nothing to compute or store for
+     * them), then the path of the outcome; each output is stored once computed, each state
+     * once nothing reads its present value any more. */
     const int32_t t16 = asmcgen_rsr32(st->pf_pos, 1);
     const int32_t t17 = asmcgen_rsr32(st->trim, 4);
     const int32_t t18 = t16 + t17;
@@ -121,15 +123,11 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     const int32_t t20 = asmcgen_rsr32_small(in_theta, 2);
     const int32_t t21 = - t20 + t16 + t17;
     out->error = t21;
-    const int32_t t23 = asmcgen_rsr32(st->pf_vel, 1);
-    const int32_t t24 = asmcgen_rsr32_small(in_omega, 1);
-    const int32_t t25 = t23 - t24;
-    const int32_t t32 = asmcgen_rsr32(st->xi, 7);
-    const int32_t t33 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t32, 32) + asmcgen_mul64(p->kd, t25) + asmcgen_mul64(p->kp, t21)), 32); /* in range by construction */
     const int32_t t34 = asmcgen_rsr32_small(in_force, 1);
     const int32_t t35 = asmcgen_rsr32_small(in_force_ref, 1);
     const int32_t t36 = t34 - t35;
     const int32_t t37 = asmcgen_abs32(t36);
+    const bool t66 = t37 > p->dev_band;
     const int32_t t38 = asmcgen_rsr32(st->th_prev, 1);
     const int32_t t39 = t38 - t19;
     const int32_t t40 = asmcgen_abs32(t39);
@@ -143,63 +141,69 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     const int32_t t50 = asmcgen_abs32(t49);
     const bool t53 = t50 > p->stuck_angle;
     const bool t54 = t44 && t53;
-    const bool t55 = !t43;
-    const int32_t t56 = asmcgen_abs32(t33);
-    const bool t59 = t56 > p->torque_limit;
-    const bool t60 = t55 && t59;
-    const bool t63 = st->dev_count > p->c0;
-    const bool t66 = t37 > p->dev_band;
-    const bool t67 = t63 && t66;
-    const int32_t t69 = -2097152;
-    const int32_t t70 = asmcgen_max_i32(t69, t33);
-    const int32_t t71 = asmcgen_min_i32(p->torque_limit, t70);
-    const int32_t t72 = 0;
-    const int32_t t73 = t43 ? t72 : t71;
-    out->torque = t73;
-    const int32_t t90 = -266794;
-    const int32_t t92 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t90, st->pf_pos) + asmcgen_mul64(p->c2, st->pf_acc) + asmcgen_mul64(p->c3, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c4, in_force_ref), 1)), 32); /* in range by construction */
-    const int32_t t93 = asmcgen_rsr32_small(t92, 5);
-    const int32_t t94 = asmcgen_add_sat32(st->pf_pos, t93);
-    const int32_t t95 = t43 ? st->pf_pos : t94;
-    const int32_t t115 = -40152465;
-    const int32_t t118 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t115, st->pf_vel) + asmcgen_mul64(p->c6, st->pf_acc) + asmcgen_mul64(p->c8, in_force_ref) + asmcgen_mul64(p->neg_c7, st->pf_pos)), 32); /* in range by construction */
-    const int32_t t119 = asmcgen_rsr32_small(t118, 4);
-    const int32_t t120 = asmcgen_add_sat32(st->pf_vel, t119);
-    const int32_t t121 = t43 ? st->pf_vel : t120;
-    const int32_t t143 = -1010514823;
-    const int32_t t146 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c12, in_force_ref) + asmcgen_mul64(t143, st->pf_acc) + asmcgen_mul64(p->neg_c10, st->pf_vel) + asmcgen_mul64(p->neg_c11, st->pf_pos)), 32); /* in range by construction */
-    st->pf_vel = t121;
-    const int32_t t147 = asmcgen_rsr32_small(t146, 2);
-    const int32_t t148 = asmcgen_add_sat32(st->pf_acc, t147);
-    const int32_t t149 = t43 ? st->pf_acc : t148;
-    st->pf_acc = t149;
-    const int32_t t153 = -1288490189;
-    const int32_t t155 = 0;
-    const int32_t t156 = asmcgen_max_i32(t155, st->pf_pos);
-    st->pf_pos = t95;
-    const int32_t t168 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c13, t156) + asmcgen_mul64(p->neg_c14, in_force)), 32); /* in range by construction */
-    const int32_t t169 = asmcgen_rsr32_small(t168, 2);
-    const int32_t t170 = asmcgen_add_sat32(st->trim, t169);
-    const int32_t t171 = asmcgen_max_i32(t153, t170);
-    const int32_t t172 = asmcgen_min_i32(p->trim_max, t171);
-    const bool t173 = t43 || t54 || t60;
-    const int32_t t174 = t173 ? st->trim : t172;
-    st->trim = t174;
-    const int32_t t175 = t43 ? st->th_prev : in_theta;
-    st->th_prev = t175;
+    status |= t54 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u;
     const int32_t t176 = t44 ? st->anchor : in_theta;
     st->anchor = t176;
-    const int32_t t179 = 0;
+    const bool t63 = st->dev_count > p->c0;
+    const bool t67 = t63 && t66;
+    status |= t67 ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u;
     const int32_t t180 = 2097152;
     const int32_t t184 = asmcgen_add_sat32(st->dev_count, t180);
+    const int32_t t179 = 0;
     const int32_t t185 = t66 ? t184 : t179;
     const int32_t t186 = asmcgen_max_i32(t179, t185);
     const int32_t t187 = asmcgen_min_i32(p->dev_samples, t186);
     st->dev_count = t187;
-    const int32_t t193 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c15, t21)), 32); /* in range by construction */
-    const int32_t t194 = asmcgen_add_sat32(st->xi, t193);
-    const bool t195 = t43 || t60;
-    const int32_t t196 = t195 ? st->xi : t194;
-    st->xi = t196;
-    out->status = status | (t43 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t54 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t60 ? ASMCGEN_STATUS_SATURATED : 0u) | (t67 ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
+    if (t43) {
+        const int32_t t72 = 0;
+        out->torque = t72;
+        out->status = status | ASMCGEN_STATUS_ENCODER_FAULT;
+    } else {
+        st->th_prev = in_theta;
+        const int32_t t24 = asmcgen_rsr32_small(in_omega, 1);
+        const int32_t t23 = asmcgen_rsr32(st->pf_vel, 1);
+        const int32_t t25 = t23 - t24;
+        const int32_t t32 = asmcgen_rsr32(st->xi, 7);
+        const int32_t t33 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t32, 32) + asmcgen_mul64(p->kd, t25) + asmcgen_mul64(p->kp, t21)), 32); /* in range by construction */
+        const int32_t t56 = asmcgen_abs32(t33);
+        const bool t59 = t56 > p->torque_limit;
+        const int32_t t69 = -2097152;
+        const int32_t t70 = asmcgen_max_i32(t69, t33);
+        const int32_t t71 = asmcgen_min_i32(p->torque_limit, t70);
+        out->torque = t71;
+        const int32_t t90 = -266794;
+        const int32_t t92 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t90, st->pf_pos) + asmcgen_mul64(p->c2, st->pf_acc) + asmcgen_mul64(p->c3, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c4, in_force_ref), 1)), 32); /* in range by construction */
+        const int32_t t93 = asmcgen_rsr32_small(t92, 5);
+        const int32_t t94 = asmcgen_add_sat32(st->pf_pos, t93);
+        const int32_t t115 = -40152465;
+        const int32_t t118 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t115, st->pf_vel) + asmcgen_mul64(p->c6, st->pf_acc) + asmcgen_mul64(p->c8, in_force_ref) + asmcgen_mul64(p->neg_c7, st->pf_pos)), 32); /* in range by construction */
+        const int32_t t119 = asmcgen_rsr32_small(t118, 4);
+        const int32_t t120 = asmcgen_add_sat32(st->pf_vel, t119);
+        const int32_t t143 = -1010514823;
+        const int32_t t146 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c12, in_force_ref) + asmcgen_mul64(t143, st->pf_acc) + asmcgen_mul64(p->neg_c10, st->pf_vel) + asmcgen_mul64(p->neg_c11, st->pf_pos)), 32); /* in range by construction */
+        st->pf_vel = t120;
+        const int32_t t147 = asmcgen_rsr32_small(t146, 2);
+        const int32_t t148 = asmcgen_add_sat32(st->pf_acc, t147);
+        st->pf_acc = t148;
+        if (t59) {
+            st->pf_pos = t94;
+            out->status = status | ASMCGEN_STATUS_SATURATED;
+        } else {
+            const int32_t t193 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c15, t21)), 32); /* in range by construction */
+            const int32_t t194 = asmcgen_add_sat32(st->xi, t193);
+            st->xi = t194;
+            const int32_t t155 = 0;
+            const int32_t t156 = asmcgen_max_i32(t155, st->pf_pos);
+            st->pf_pos = t94;
+            const int32_t t168 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c13, t156) + asmcgen_mul64(p->neg_c14, in_force)), 32); /* in range by construction */
+            const int32_t t169 = asmcgen_rsr32_small(t168, 2);
+            const int32_t t170 = asmcgen_add_sat32(st->trim, t169);
+            const int32_t t153 = -1288490189;
+            const int32_t t171 = asmcgen_max_i32(t153, t170);
+            const int32_t t172 = asmcgen_min_i32(p->trim_max, t171);
+            const int32_t t174 = t54 ? st->trim : t172;
+            st->trim = t174;
+            out->status = status;
+        }
+    }
 }

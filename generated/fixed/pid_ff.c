@@ -56,7 +56,7 @@ void pid_ff_init(pid_ff_state_t *st, const pid_ff_params_t *p)
 void pid_ff_reset(pid_ff_state_t *st, const pid_ff_input_t *in)
 {
     const pid_ff_params_t *p = st->p;
-    if (p == NULL) {
+    if (st->p == NULL) {
         st->ready = false;
         return;
     }
@@ -113,8 +113,10 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
         in_force = (in_force < -209715200) ? -209715200 : 2097152000;
         status = ASMCGEN_STATUS_INPUT_RANGE;
     }
-    /* Outputs from the present state and inputs, then the next state: each output is stored
-     * once computed, each state once nothing reads its present value any more. */
+    /* Outputs from the present state and inputs, then the next state: the supervisor's
+     * decisions taken once (a fault holds the law's states: nothing to compute or store for
+     * them), then the path of the outcome; each output is stored once computed, each state
+     * once nothing reads its present value any more. */
     const int32_t t16 = asmcgen_rsr32(st->pf_pos, 1);
     const int32_t t17 = asmcgen_rsr32(st->trim, 4);
     const int32_t t18 = t16 + t17;
@@ -123,12 +125,11 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
     const int32_t t20 = asmcgen_rsr32_small(in_theta, 2);
     const int32_t t21 = - t20 + t16 + t17;
     out->error = t21;
-    const int32_t t38 = asmcgen_rsr32(st->xi, 7);
-    const int32_t t39 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t38, 32) + asmcgen_mul64(p->c0, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_mul64(p->kp, t21) + asmcgen_mul64(p->neg_kd, in_omega)), 32); /* in range by construction */
     const int32_t t40 = asmcgen_rsr32_small(in_force, 1);
     const int32_t t41 = asmcgen_rsr32_small(in_force_ref, 1);
     const int32_t t42 = t40 - t41;
     const int32_t t43 = asmcgen_abs32(t42);
+    const bool t72 = t43 > p->dev_band;
     const int32_t t44 = asmcgen_rsr32(st->th_prev, 1);
     const int32_t t45 = t44 - t19;
     const int32_t t46 = asmcgen_abs32(t45);
@@ -142,63 +143,66 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
     const int32_t t56 = asmcgen_abs32(t55);
     const bool t59 = t56 > p->stuck_angle;
     const bool t60 = t50 && t59;
-    const bool t61 = !t49;
-    const int32_t t62 = asmcgen_abs32(t39);
-    const bool t65 = t62 > p->torque_limit;
-    const bool t66 = t61 && t65;
-    const bool t69 = st->dev_count > p->c1;
-    const bool t72 = t43 > p->dev_band;
-    const bool t73 = t69 && t72;
-    const int32_t t75 = -2097152;
-    const int32_t t76 = asmcgen_max_i32(t75, t39);
-    const int32_t t77 = asmcgen_min_i32(p->torque_limit, t76);
-    const int32_t t78 = 0;
-    const int32_t t79 = t49 ? t78 : t77;
-    out->torque = t79;
-    const int32_t t96 = -266794;
-    const int32_t t98 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t96, st->pf_pos) + asmcgen_mul64(p->c3, st->pf_acc) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c5, in_force_ref), 1)), 32); /* in range by construction */
-    const int32_t t99 = asmcgen_rsr32_small(t98, 5);
-    const int32_t t100 = asmcgen_add_sat32(st->pf_pos, t99);
-    const int32_t t101 = t49 ? st->pf_pos : t100;
-    const int32_t t121 = -40152465;
-    const int32_t t124 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t121, st->pf_vel) + asmcgen_mul64(p->c7, st->pf_acc) + asmcgen_mul64(p->c9, in_force_ref) + asmcgen_mul64(p->neg_c8, st->pf_pos)), 32); /* in range by construction */
-    const int32_t t125 = asmcgen_rsr32_small(t124, 4);
-    const int32_t t126 = asmcgen_add_sat32(st->pf_vel, t125);
-    const int32_t t127 = t49 ? st->pf_vel : t126;
-    const int32_t t148 = -1010514823;
-    const int32_t t152 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t148, st->pf_acc) + asmcgen_mul64(p->c13, in_force_ref) + asmcgen_mul64(p->neg_c11, st->pf_vel) + asmcgen_mul64(p->neg_c12, st->pf_pos)), 32); /* in range by construction */
-    st->pf_vel = t127;
-    const int32_t t153 = asmcgen_rsr32_small(t152, 2);
-    const int32_t t154 = asmcgen_add_sat32(st->pf_acc, t153);
-    const int32_t t155 = t49 ? st->pf_acc : t154;
-    st->pf_acc = t155;
-    const int32_t t159 = -1288490189;
-    const int32_t t161 = 0;
-    const int32_t t162 = asmcgen_max_i32(t161, st->pf_pos);
-    st->pf_pos = t101;
-    const int32_t t174 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c14, t162) + asmcgen_mul64(p->neg_c15, in_force)), 32); /* in range by construction */
-    const int32_t t175 = asmcgen_rsr32_small(t174, 2);
-    const int32_t t176 = asmcgen_add_sat32(st->trim, t175);
-    const int32_t t177 = asmcgen_max_i32(t159, t176);
-    const int32_t t178 = asmcgen_min_i32(p->trim_max, t177);
-    const bool t179 = t49 || t60 || t66;
-    const int32_t t180 = t179 ? st->trim : t178;
-    st->trim = t180;
-    const int32_t t181 = t49 ? st->th_prev : in_theta;
-    st->th_prev = t181;
+    status |= t60 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u;
     const int32_t t182 = t50 ? st->anchor : in_theta;
     st->anchor = t182;
-    const int32_t t185 = 0;
+    const bool t69 = st->dev_count > p->c1;
+    const bool t73 = t69 && t72;
+    status |= t73 ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u;
     const int32_t t186 = 2097152;
     const int32_t t190 = asmcgen_add_sat32(st->dev_count, t186);
+    const int32_t t185 = 0;
     const int32_t t191 = t72 ? t190 : t185;
     const int32_t t192 = asmcgen_max_i32(t185, t191);
     const int32_t t193 = asmcgen_min_i32(p->dev_samples, t192);
     st->dev_count = t193;
-    const int32_t t199 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c16, t21)), 32); /* in range by construction */
-    const int32_t t200 = asmcgen_add_sat32(st->xi, t199);
-    const bool t201 = t49 || t66;
-    const int32_t t202 = t201 ? st->xi : t200;
-    st->xi = t202;
-    out->status = status | (t49 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t60 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t66 ? ASMCGEN_STATUS_SATURATED : 0u) | (t73 ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
+    if (t49) {
+        const int32_t t78 = 0;
+        out->torque = t78;
+        out->status = status | ASMCGEN_STATUS_ENCODER_FAULT;
+    } else {
+        st->th_prev = in_theta;
+        const int32_t t38 = asmcgen_rsr32(st->xi, 7);
+        const int32_t t39 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t38, 32) + asmcgen_mul64(p->c0, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_mul64(p->kp, t21) + asmcgen_mul64(p->neg_kd, in_omega)), 32); /* in range by construction */
+        const int32_t t62 = asmcgen_abs32(t39);
+        const bool t65 = t62 > p->torque_limit;
+        const int32_t t75 = -2097152;
+        const int32_t t76 = asmcgen_max_i32(t75, t39);
+        const int32_t t77 = asmcgen_min_i32(p->torque_limit, t76);
+        out->torque = t77;
+        const int32_t t96 = -266794;
+        const int32_t t98 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t96, st->pf_pos) + asmcgen_mul64(p->c3, st->pf_acc) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c5, in_force_ref), 1)), 32); /* in range by construction */
+        const int32_t t99 = asmcgen_rsr32_small(t98, 5);
+        const int32_t t100 = asmcgen_add_sat32(st->pf_pos, t99);
+        const int32_t t121 = -40152465;
+        const int32_t t124 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t121, st->pf_vel) + asmcgen_mul64(p->c7, st->pf_acc) + asmcgen_mul64(p->c9, in_force_ref) + asmcgen_mul64(p->neg_c8, st->pf_pos)), 32); /* in range by construction */
+        const int32_t t125 = asmcgen_rsr32_small(t124, 4);
+        const int32_t t126 = asmcgen_add_sat32(st->pf_vel, t125);
+        const int32_t t148 = -1010514823;
+        const int32_t t152 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t148, st->pf_acc) + asmcgen_mul64(p->c13, in_force_ref) + asmcgen_mul64(p->neg_c11, st->pf_vel) + asmcgen_mul64(p->neg_c12, st->pf_pos)), 32); /* in range by construction */
+        st->pf_vel = t126;
+        const int32_t t153 = asmcgen_rsr32_small(t152, 2);
+        const int32_t t154 = asmcgen_add_sat32(st->pf_acc, t153);
+        st->pf_acc = t154;
+        if (t65) {
+            st->pf_pos = t100;
+            out->status = status | ASMCGEN_STATUS_SATURATED;
+        } else {
+            const int32_t t199 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c16, t21)), 32); /* in range by construction */
+            const int32_t t200 = asmcgen_add_sat32(st->xi, t199);
+            st->xi = t200;
+            const int32_t t161 = 0;
+            const int32_t t162 = asmcgen_max_i32(t161, st->pf_pos);
+            st->pf_pos = t100;
+            const int32_t t174 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c14, t162) + asmcgen_mul64(p->neg_c15, in_force)), 32); /* in range by construction */
+            const int32_t t175 = asmcgen_rsr32_small(t174, 2);
+            const int32_t t176 = asmcgen_add_sat32(st->trim, t175);
+            const int32_t t159 = -1288490189;
+            const int32_t t177 = asmcgen_max_i32(t159, t176);
+            const int32_t t178 = asmcgen_min_i32(p->trim_max, t177);
+            const int32_t t180 = t60 ? st->trim : t178;
+            st->trim = t180;
+            out->status = status;
+        }
+    }
 }

@@ -116,8 +116,10 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
         in_force = (in_force < -209715200) ? -209715200 : 2097152000;
         status = ASMCGEN_STATUS_INPUT_RANGE;
     }
-    /* Outputs from the present state and inputs, then the next state: each output is stored
-     * once computed, each state once nothing reads its present value any more. */
+    /* Outputs from the present state and inputs, then the next state: the supervisor's
+     * decisions taken once (a fault holds the law's states: nothing to compute or store for
+     * them), then the path of the outcome; each output is stored once computed, each state
+     * once nothing reads its present value any more. */
     const int32_t t16 = asmcgen_rsr32(st->pf_pos, 1);
     const int32_t t17 = asmcgen_rsr32(st->trim, 4);
     const int32_t t18 = t16 + t17;
@@ -130,12 +132,11 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
     const int32_t t31 = asmcgen_rsr32_small(in_omega, 6);
     const int32_t t32 = (int32_t)asmcgen_rsr64((asmcgen_lsl64((int64_t)t30, 32) - asmcgen_lsl64((int64_t)t31, 32) + asmcgen_mul64(p->c1, st->ie) + asmcgen_mul64(p->c2, t21)), 32); /* in range by construction */
     out->s = t32;
-    const int32_t t38 = asmcgen_sgn_i32(t32);
-    const int32_t t48 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c0, in_omega) + asmcgen_mul64(p->c3, t21) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_lsl64(asmcgen_mulsgn64(p->k_sw, t38), 32)), 32); /* in range by construction */
     const int32_t t49 = asmcgen_rsr32_small(in_force, 1);
     const int32_t t50 = asmcgen_rsr32_small(in_force_ref, 1);
     const int32_t t51 = t49 - t50;
     const int32_t t52 = asmcgen_abs32(t51);
+    const bool t81 = t52 > p->dev_band;
     const int32_t t53 = asmcgen_rsr32(st->th_prev, 1);
     const int32_t t54 = t53 - t19;
     const int32_t t55 = asmcgen_abs32(t54);
@@ -149,65 +150,69 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
     const int32_t t65 = asmcgen_abs32(t64);
     const bool t68 = t65 > p->stuck_angle;
     const bool t69 = t59 && t68;
-    const bool t70 = !t58;
-    const int32_t t71 = asmcgen_abs32(t48);
-    const bool t74 = t71 > p->torque_limit;
-    const bool t75 = t70 && t74;
-    const bool t78 = st->dev_count > p->c5;
-    const bool t81 = t52 > p->dev_band;
-    const bool t82 = t78 && t81;
-    const int32_t t84 = -8388608;
-    const int32_t t85 = asmcgen_max_i32(t84, t48);
-    const int32_t t86 = asmcgen_min_i32(p->torque_limit, t85);
-    const int32_t t87 = 0;
-    const int32_t t88 = t58 ? t87 : t86;
-    out->torque = t88;
-    const int32_t t105 = -266794;
-    const int32_t t107 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t105, st->pf_pos) + asmcgen_mul64(p->c7, st->pf_acc) + asmcgen_mul64(p->c8, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c9, in_force_ref), 1)), 32); /* in range by construction */
-    const int32_t t108 = asmcgen_rsr32_small(t107, 5);
-    const int32_t t109 = asmcgen_add_sat32(st->pf_pos, t108);
-    const int32_t t110 = t58 ? st->pf_pos : t109;
-    const int32_t t130 = -40152465;
-    const int32_t t133 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t130, st->pf_vel) + asmcgen_mul64(p->c11, st->pf_acc) + asmcgen_mul64(p->c13, in_force_ref) + asmcgen_mul64(p->neg_c12, st->pf_pos)), 32); /* in range by construction */
-    const int32_t t134 = asmcgen_rsr32_small(t133, 4);
-    const int32_t t135 = asmcgen_add_sat32(st->pf_vel, t134);
-    const int32_t t136 = t58 ? st->pf_vel : t135;
-    const int32_t t157 = -1010514823;
-    const int32_t t161 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t157, st->pf_acc) + asmcgen_mul64(p->c17, in_force_ref) + asmcgen_mul64(p->neg_c15, st->pf_vel) + asmcgen_mul64(p->neg_c16, st->pf_pos)), 32); /* in range by construction */
-    st->pf_vel = t136;
-    const int32_t t162 = asmcgen_rsr32_small(t161, 2);
-    const int32_t t163 = asmcgen_add_sat32(st->pf_acc, t162);
-    const int32_t t164 = t58 ? st->pf_acc : t163;
-    st->pf_acc = t164;
-    const int32_t t168 = -1288490189;
-    const int32_t t170 = 0;
-    const int32_t t171 = asmcgen_max_i32(t170, st->pf_pos);
-    st->pf_pos = t110;
-    const int32_t t183 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c18, t171) + asmcgen_mul64(p->neg_c19, in_force)), 32); /* in range by construction */
-    const int32_t t184 = asmcgen_rsr32_small(t183, 2);
-    const int32_t t185 = asmcgen_add_sat32(st->trim, t184);
-    const int32_t t186 = asmcgen_max_i32(t168, t185);
-    const int32_t t187 = asmcgen_min_i32(p->trim_max, t186);
-    const bool t188 = t58 || t69 || t75;
-    const int32_t t189 = t188 ? st->trim : t187;
-    st->trim = t189;
-    const int32_t t190 = t58 ? st->th_prev : in_theta;
-    st->th_prev = t190;
+    status |= t69 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u;
     const int32_t t191 = t59 ? st->anchor : in_theta;
     st->anchor = t191;
-    const int32_t t194 = 0;
+    const bool t78 = st->dev_count > p->c5;
+    const bool t82 = t78 && t81;
+    status |= t82 ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u;
     const int32_t t195 = 2097152;
     const int32_t t199 = asmcgen_add_sat32(st->dev_count, t195);
+    const int32_t t194 = 0;
     const int32_t t200 = t81 ? t199 : t194;
     const int32_t t201 = asmcgen_max_i32(t194, t200);
     const int32_t t202 = asmcgen_min_i32(p->dev_samples, t201);
     st->dev_count = t202;
-    const int32_t t208 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->Ts, t21)), 32); /* in range by construction */
-    const int32_t t209 = asmcgen_add_sat32(st->ie, t208);
-    const int32_t t210 = asmcgen_abs32(t32);
-    const bool t213 = t210 > p->s_band;
-    const bool t214 = t58 || t75 || t213;
-    const int32_t t215 = t214 ? st->ie : t209;
-    st->ie = t215;
-    out->status = status | (t58 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t69 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t75 ? ASMCGEN_STATUS_SATURATED : 0u) | (t82 ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
+    if (t58) {
+        const int32_t t87 = 0;
+        out->torque = t87;
+        out->status = status | ASMCGEN_STATUS_ENCODER_FAULT;
+    } else {
+        st->th_prev = in_theta;
+        const int32_t t38 = asmcgen_sgn_i32(t32);
+        const int32_t t48 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c0, in_omega) + asmcgen_mul64(p->c3, t21) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_lsl64(asmcgen_mulsgn64(p->k_sw, t38), 32)), 32); /* in range by construction */
+        const int32_t t71 = asmcgen_abs32(t48);
+        const bool t74 = t71 > p->torque_limit;
+        const int32_t t84 = -8388608;
+        const int32_t t85 = asmcgen_max_i32(t84, t48);
+        const int32_t t86 = asmcgen_min_i32(p->torque_limit, t85);
+        out->torque = t86;
+        const int32_t t105 = -266794;
+        const int32_t t107 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t105, st->pf_pos) + asmcgen_mul64(p->c7, st->pf_acc) + asmcgen_mul64(p->c8, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c9, in_force_ref), 1)), 32); /* in range by construction */
+        const int32_t t108 = asmcgen_rsr32_small(t107, 5);
+        const int32_t t109 = asmcgen_add_sat32(st->pf_pos, t108);
+        const int32_t t130 = -40152465;
+        const int32_t t133 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t130, st->pf_vel) + asmcgen_mul64(p->c11, st->pf_acc) + asmcgen_mul64(p->c13, in_force_ref) + asmcgen_mul64(p->neg_c12, st->pf_pos)), 32); /* in range by construction */
+        const int32_t t134 = asmcgen_rsr32_small(t133, 4);
+        const int32_t t135 = asmcgen_add_sat32(st->pf_vel, t134);
+        const int32_t t157 = -1010514823;
+        const int32_t t161 = (int32_t)asmcgen_rsr64((asmcgen_mul64(t157, st->pf_acc) + asmcgen_mul64(p->c17, in_force_ref) + asmcgen_mul64(p->neg_c15, st->pf_vel) + asmcgen_mul64(p->neg_c16, st->pf_pos)), 32); /* in range by construction */
+        st->pf_vel = t135;
+        const int32_t t162 = asmcgen_rsr32_small(t161, 2);
+        const int32_t t163 = asmcgen_add_sat32(st->pf_acc, t162);
+        st->pf_acc = t163;
+        if (t74) {
+            st->pf_pos = t109;
+            out->status = status | ASMCGEN_STATUS_SATURATED;
+        } else {
+            const int32_t t208 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->Ts, t21)), 32); /* in range by construction */
+            const int32_t t209 = asmcgen_add_sat32(st->ie, t208);
+            const int32_t t210 = asmcgen_abs32(t32);
+            const bool t213 = t210 > p->s_band;
+            const int32_t t215 = t213 ? st->ie : t209;
+            st->ie = t215;
+            const int32_t t170 = 0;
+            const int32_t t171 = asmcgen_max_i32(t170, st->pf_pos);
+            st->pf_pos = t109;
+            const int32_t t183 = (int32_t)asmcgen_rsr64((asmcgen_mul64(p->c18, t171) + asmcgen_mul64(p->neg_c19, in_force)), 32); /* in range by construction */
+            const int32_t t184 = asmcgen_rsr32_small(t183, 2);
+            const int32_t t185 = asmcgen_add_sat32(st->trim, t184);
+            const int32_t t168 = -1288490189;
+            const int32_t t186 = asmcgen_max_i32(t168, t185);
+            const int32_t t187 = asmcgen_min_i32(p->trim_max, t186);
+            const int32_t t189 = t69 ? st->trim : t187;
+            st->trim = t189;
+            out->status = status;
+        }
+    }
 }

@@ -123,7 +123,7 @@ void asmc_dob_init(asmc_dob_state_t *st, const asmc_dob_params_t *p)
 void asmc_dob_reset(asmc_dob_state_t *st, const asmc_dob_input_t *in)
 {
     const asmc_dob_params_t *p = st->p;
-    if ((p == NULL) || !(asmc_dob_finite(in->theta) && asmc_dob_finite(in->omega) && asmc_dob_finite(in->force_ref) && asmc_dob_finite(in->force))) {
+    if ((st->p == NULL) || !(asmc_dob_finite(in->theta) && asmc_dob_finite(in->omega) && asmc_dob_finite(in->force_ref) && asmc_dob_finite(in->force))) {
         st->ready = false;
         return;
     }
@@ -161,7 +161,6 @@ void asmc_dob_reset(asmc_dob_state_t *st, const asmc_dob_input_t *in)
     st->k = r_k;
     st->ready = true;
 }
-
 void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
                    asmc_dob_output_t *out)
 {
@@ -194,59 +193,96 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
         if (g.force < -100.0f) { g.force = -100.0f; status = ASMCGEN_STATUS_INPUT_RANGE; }
         else if (g.force > 1000.0f) { g.force = 1000.0f; status = ASMCGEN_STATUS_INPUT_RANGE; }
     }
-    /* Outputs from the present state and inputs, then the next state. */
+    /* Outputs from the present state and inputs, then the next state: the supervisor's
+     * decisions taken once (a fault holds the law's states: nothing to compute or store for
+     * them), then the path of the outcome. Each path ends with one test for what it stores
+     * and the torque (the other outputs come from the present state, tested when it was
+     * stored, and the clamped inputs; a held state is the present one): a sum with a NaN or
+     * an infinity in it is not finite (NaN and infinity propagate through the additions
+     * whatever their order); finite terms of the size a state can reach cannot overflow it.
+     * The outputs are written before the stores (some are the present state). */
     const float w0 = -g.theta;
     const float w1 = st->pf_pos + st->trim;
     const float w2 = w0 + w1;
     const float w3 = p->c1*st->ie + p->c2*w2 - g.omega + st->pf_vel;
-    const float w4 = -p->c0*g.omega + p->c3*w2 + p->c4*st->pf_vel + p->inertia*st->pf_acc + asmc_dob_mulsgn(st->k, w3) + st->z;
     const float w5 = asmc_dob_abs(g.force - g.force_ref);
-    const float w6 = asmc_dob_abs(w3);
     const bool y_encoder_fault = asmc_dob_abs(st->th_prev + w0) > p->jump_max;
     const bool y_load_cell_fault = g.force == st->f_prev && asmc_dob_abs(asmc_dob_max(0.0f, st->anchor) - asmc_dob_max(0.0f, g.theta)) > p->stuck_angle;
-    const bool y_saturated = (!y_encoder_fault) && asmc_dob_abs(w4) > p->torque_limit;
     const bool y_force_deviation = st->dev_count > p->c5 && w5 > p->dev_band;
-    const float y_torque = ((y_encoder_fault) ? (0.0f) : (asmc_dob_min(p->torque_limit, asmc_dob_max(-p->torque_limit, w4))));
-    const float y_theta_d = w1;
-    const float y_error = w2;
-    const float y_s = w3;
-    const float y_k = st->k;
     const float y_td_hat = -p->c6*g.omega + st->z;
-    const float pf_pos_next = ((y_encoder_fault) ? (st->pf_pos) : (p->c10*g.force_ref + p->c7*st->pf_pos + p->c8*st->pf_acc + p->c9*st->pf_vel));
-    const float pf_vel_next = ((y_encoder_fault) ? (st->pf_vel) : (p->c11*st->pf_vel + p->c12*st->pf_acc - p->c13*st->pf_pos + p->c14*g.force_ref));
-    const float pf_acc_next = ((y_encoder_fault) ? (st->pf_acc) : (p->c15*st->pf_acc - p->c16*st->pf_vel - p->c17*st->pf_pos + p->c18*g.force_ref));
-    const float trim_next = ((y_encoder_fault || y_load_cell_fault || y_saturated) ? (st->trim) : (asmc_dob_min(p->trim_max, asmc_dob_max(-p->trim_max, p->c19*asmc_dob_max(0.0f, st->pf_pos) - p->c20*g.force + st->trim))));
-    const float th_prev_next = ((y_encoder_fault) ? (st->th_prev) : (g.theta));
-    const float f_prev_next = g.force;
     const float anchor_next = ((st->f_prev == g.force) ? (st->anchor) : (g.theta));
     const float dev_count_next = asmc_dob_min(p->dev_samples, asmc_dob_max(0.0f, ((p->dev_band < w5) ? (st->dev_count + 1.0f) : (0.0f))));
-    const float ie_next = ((y_encoder_fault || y_saturated || p->s_band < w6) ? (st->ie) : (p->Ts*w2 + st->ie));
-    const float z_next = ((y_encoder_fault) ? (st->z) : (p->c21*st->z + p->c22*y_torque + p->c23*g.omega));
-    const float k_next = ((y_encoder_fault || y_saturated) ? (st->k) : (asmc_dob_min(p->gain_max, asmc_dob_max(p->adapt_eta, p->Ts*((p->adapt_eta < st->k) ? (asmc_dob_mulsgn(p->adapt_rate*w6, -p->adapt_eps + w6) + p->c24 - st->k*p->leakage) : (p->adapt_eta)) + st->k))));
-    /* One test for what the step stores and the torque (the other outputs come from the
-     * present state, tested when it was stored, and the clamped inputs): a sum with a NaN or
-     * an infinity in it is not finite (NaN and infinity propagate through the additions
-     * whatever their order); finite terms of the size a state can reach cannot overflow it. */
-    if (!asmc_dob_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + trim_next + dev_count_next + ie_next + z_next + k_next)) {
-        asmc_dob_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
-        return;
+    if (y_encoder_fault) {
+        if (!asmc_dob_finite(dev_count_next)) {
+            asmc_dob_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
+            return;
+        }
+        out->torque = 0.0f;
+        out->theta_d = w1;
+        out->error = w2;
+        out->s = w3;
+        out->k = st->k;
+        out->td_hat = y_td_hat;
+        st->f_prev = g.force;
+        st->anchor = anchor_next;
+        st->dev_count = dev_count_next;
+        out->status = status | ASMCGEN_STATUS_ENCODER_FAULT | (y_load_cell_fault ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (y_force_deviation ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
+    } else {
+        const float w4 = -p->c0*g.omega + p->c3*w2 + p->c4*st->pf_vel + p->inertia*st->pf_acc + asmc_dob_mulsgn(st->k, w3) + st->z;
+        const bool y_saturated = asmc_dob_abs(w4) > p->torque_limit;
+        const float pf_pos_next = p->c10*g.force_ref + p->c7*st->pf_pos + p->c8*st->pf_acc + p->c9*st->pf_vel;
+        const float pf_vel_next = p->c11*st->pf_vel + p->c12*st->pf_acc - p->c13*st->pf_pos + p->c14*g.force_ref;
+        const float pf_acc_next = p->c15*st->pf_acc - p->c16*st->pf_vel - p->c17*st->pf_pos + p->c18*g.force_ref;
+        if (y_saturated) {
+            const float y_torque = asmc_dob_min(p->torque_limit, asmc_dob_max(-p->torque_limit, w4));
+            const float z_next = p->c21*st->z + p->c22*y_torque + p->c23*g.omega;
+            if (!asmc_dob_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + dev_count_next + z_next)) {
+                asmc_dob_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
+                return;
+            }
+            out->torque = y_torque;
+            out->theta_d = w1;
+            out->error = w2;
+            out->s = w3;
+            out->k = st->k;
+            out->td_hat = y_td_hat;
+            st->pf_pos = pf_pos_next;
+            st->pf_vel = pf_vel_next;
+            st->pf_acc = pf_acc_next;
+            st->th_prev = g.theta;
+            st->f_prev = g.force;
+            st->anchor = anchor_next;
+            st->dev_count = dev_count_next;
+            st->z = z_next;
+            out->status = status | (y_load_cell_fault ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | ASMCGEN_STATUS_SATURATED | (y_force_deviation ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
+        } else {
+            const float w6 = asmc_dob_abs(w3);
+            const float trim_next = ((y_load_cell_fault) ? (st->trim) : (asmc_dob_min(p->trim_max, asmc_dob_max(-p->trim_max, p->c19*asmc_dob_max(0.0f, st->pf_pos) - p->c20*g.force + st->trim))));
+            const float ie_next = ((p->s_band < w6) ? (st->ie) : (p->Ts*w2 + st->ie));
+            const float z_next = p->c21*st->z + p->c22*w4 + p->c23*g.omega;
+            const float k_next = asmc_dob_min(p->gain_max, asmc_dob_max(p->adapt_eta, p->Ts*((p->adapt_eta < st->k) ? (asmc_dob_mulsgn(p->adapt_rate*w6, -p->adapt_eps + w6) + p->c24 - st->k*p->leakage) : (p->adapt_eta)) + st->k));
+            if (!asmc_dob_finite(w4 + pf_pos_next + pf_vel_next + pf_acc_next + trim_next + dev_count_next + ie_next + z_next + k_next)) {
+                asmc_dob_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
+                return;
+            }
+            out->torque = w4;
+            out->theta_d = w1;
+            out->error = w2;
+            out->s = w3;
+            out->k = st->k;
+            out->td_hat = y_td_hat;
+            st->pf_pos = pf_pos_next;
+            st->pf_vel = pf_vel_next;
+            st->pf_acc = pf_acc_next;
+            st->trim = trim_next;
+            st->th_prev = g.theta;
+            st->f_prev = g.force;
+            st->anchor = anchor_next;
+            st->dev_count = dev_count_next;
+            st->ie = ie_next;
+            st->z = z_next;
+            st->k = k_next;
+            out->status = status | (y_load_cell_fault ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (y_force_deviation ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
+        }
     }
-    st->pf_pos = pf_pos_next;
-    st->pf_vel = pf_vel_next;
-    st->pf_acc = pf_acc_next;
-    st->trim = trim_next;
-    st->th_prev = th_prev_next;
-    st->f_prev = f_prev_next;
-    st->anchor = anchor_next;
-    st->dev_count = dev_count_next;
-    st->ie = ie_next;
-    st->z = z_next;
-    st->k = k_next;
-    out->torque = y_torque;
-    out->theta_d = y_theta_d;
-    out->error = y_error;
-    out->s = y_s;
-    out->k = y_k;
-    out->td_hat = y_td_hat;
-    out->status = status | (y_encoder_fault ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (y_load_cell_fault ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (y_saturated ? ASMCGEN_STATUS_SATURATED : 0u) | (y_force_deviation ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
 }

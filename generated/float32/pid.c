@@ -97,7 +97,7 @@ void pid_init(pid_state_t *st, const pid_params_t *p)
 void pid_reset(pid_state_t *st, const pid_input_t *in)
 {
     const pid_params_t *p = st->p;
-    if ((p == NULL) || !(pid_finite(in->theta) && pid_finite(in->omega) && pid_finite(in->force_ref) && pid_finite(in->force))) {
+    if ((st->p == NULL) || !(pid_finite(in->theta) && pid_finite(in->omega) && pid_finite(in->force_ref) && pid_finite(in->force))) {
         st->ready = false;
         return;
     }
@@ -131,7 +131,6 @@ void pid_reset(pid_state_t *st, const pid_input_t *in)
     st->xi = r_xi;
     st->ready = true;
 }
-
 void pid_step(pid_state_t *st, const pid_input_t *in,
               pid_output_t *out)
 {
@@ -164,47 +163,78 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
         if (g.force < -100.0f) { g.force = -100.0f; status = ASMCGEN_STATUS_INPUT_RANGE; }
         else if (g.force > 1000.0f) { g.force = 1000.0f; status = ASMCGEN_STATUS_INPUT_RANGE; }
     }
-    /* Outputs from the present state and inputs, then the next state. */
+    /* Outputs from the present state and inputs, then the next state: the supervisor's
+     * decisions taken once (a fault holds the law's states: nothing to compute or store for
+     * them), then the path of the outcome. Each path ends with one test for what it stores
+     * and the torque (the other outputs come from the present state, tested when it was
+     * stored, and the clamped inputs; a held state is the present one): a sum with a NaN or
+     * an infinity in it is not finite (NaN and infinity propagate through the additions
+     * whatever their order); finite terms of the size a state can reach cannot overflow it.
+     * The outputs are written before the stores (some are the present state). */
     const float w0 = -g.theta;
     const float w1 = st->pf_pos + st->trim;
     const float w2 = w0 + w1;
-    const float w3 = p->kd*(-g.omega + st->pf_vel) + p->kp*w2 + st->xi;
     const float w4 = pid_abs(g.force - g.force_ref);
     const bool y_encoder_fault = pid_abs(st->th_prev + w0) > p->jump_max;
     const bool y_load_cell_fault = g.force == st->f_prev && pid_abs(pid_max(0.0f, st->anchor) - pid_max(0.0f, g.theta)) > p->stuck_angle;
-    const bool y_saturated = (!y_encoder_fault) && pid_abs(w3) > p->torque_limit;
     const bool y_force_deviation = st->dev_count > p->c0 && w4 > p->dev_band;
-    const float y_torque = ((y_encoder_fault) ? (0.0f) : (pid_min(p->torque_limit, pid_max(-p->torque_limit, w3))));
-    const float y_theta_d = w1;
-    const float y_error = w2;
-    const float pf_pos_next = ((y_encoder_fault) ? (st->pf_pos) : (p->c1*st->pf_pos + p->c2*st->pf_acc + p->c3*st->pf_vel + p->c4*g.force_ref));
-    const float pf_vel_next = ((y_encoder_fault) ? (st->pf_vel) : (p->c5*st->pf_vel + p->c6*st->pf_acc - p->c7*st->pf_pos + p->c8*g.force_ref));
-    const float pf_acc_next = ((y_encoder_fault) ? (st->pf_acc) : (-p->c10*st->pf_vel - p->c11*st->pf_pos + p->c12*g.force_ref + p->c9*st->pf_acc));
-    const float trim_next = ((y_encoder_fault || y_load_cell_fault || y_saturated) ? (st->trim) : (pid_min(p->trim_max, pid_max(-p->trim_max, p->c13*pid_max(0.0f, st->pf_pos) - p->c14*g.force + st->trim))));
-    const float th_prev_next = ((y_encoder_fault) ? (st->th_prev) : (g.theta));
-    const float f_prev_next = g.force;
     const float anchor_next = ((st->f_prev == g.force) ? (st->anchor) : (g.theta));
     const float dev_count_next = pid_min(p->dev_samples, pid_max(0.0f, ((p->dev_band < w4) ? (st->dev_count + 1.0f) : (0.0f))));
-    const float xi_next = ((y_encoder_fault || y_saturated) ? (st->xi) : (p->c15*w2 + st->xi));
-    /* One test for what the step stores and the torque (the other outputs come from the
-     * present state, tested when it was stored, and the clamped inputs): a sum with a NaN or
-     * an infinity in it is not finite (NaN and infinity propagate through the additions
-     * whatever their order); finite terms of the size a state can reach cannot overflow it. */
-    if (!pid_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + trim_next + dev_count_next + xi_next)) {
-        pid_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
-        return;
+    if (y_encoder_fault) {
+        if (!pid_finite(dev_count_next)) {
+            pid_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
+            return;
+        }
+        out->torque = 0.0f;
+        out->theta_d = w1;
+        out->error = w2;
+        st->f_prev = g.force;
+        st->anchor = anchor_next;
+        st->dev_count = dev_count_next;
+        out->status = status | ASMCGEN_STATUS_ENCODER_FAULT | (y_load_cell_fault ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (y_force_deviation ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
+    } else {
+        const float w3 = p->kd*(-g.omega + st->pf_vel) + p->kp*w2 + st->xi;
+        const bool y_saturated = pid_abs(w3) > p->torque_limit;
+        const float pf_pos_next = p->c1*st->pf_pos + p->c2*st->pf_acc + p->c3*st->pf_vel + p->c4*g.force_ref;
+        const float pf_vel_next = p->c5*st->pf_vel + p->c6*st->pf_acc - p->c7*st->pf_pos + p->c8*g.force_ref;
+        const float pf_acc_next = -p->c10*st->pf_vel - p->c11*st->pf_pos + p->c12*g.force_ref + p->c9*st->pf_acc;
+        if (y_saturated) {
+            const float y_torque = pid_min(p->torque_limit, pid_max(-p->torque_limit, w3));
+            if (!pid_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + dev_count_next)) {
+                pid_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
+                return;
+            }
+            out->torque = y_torque;
+            out->theta_d = w1;
+            out->error = w2;
+            st->pf_pos = pf_pos_next;
+            st->pf_vel = pf_vel_next;
+            st->pf_acc = pf_acc_next;
+            st->th_prev = g.theta;
+            st->f_prev = g.force;
+            st->anchor = anchor_next;
+            st->dev_count = dev_count_next;
+            out->status = status | (y_load_cell_fault ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | ASMCGEN_STATUS_SATURATED | (y_force_deviation ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
+        } else {
+            const float trim_next = ((y_load_cell_fault) ? (st->trim) : (pid_min(p->trim_max, pid_max(-p->trim_max, p->c13*pid_max(0.0f, st->pf_pos) - p->c14*g.force + st->trim))));
+            const float xi_next = p->c15*w2 + st->xi;
+            if (!pid_finite(w3 + pf_pos_next + pf_vel_next + pf_acc_next + trim_next + dev_count_next + xi_next)) {
+                pid_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
+                return;
+            }
+            out->torque = w3;
+            out->theta_d = w1;
+            out->error = w2;
+            st->pf_pos = pf_pos_next;
+            st->pf_vel = pf_vel_next;
+            st->pf_acc = pf_acc_next;
+            st->trim = trim_next;
+            st->th_prev = g.theta;
+            st->f_prev = g.force;
+            st->anchor = anchor_next;
+            st->dev_count = dev_count_next;
+            st->xi = xi_next;
+            out->status = status | (y_load_cell_fault ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (y_force_deviation ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
+        }
     }
-    st->pf_pos = pf_pos_next;
-    st->pf_vel = pf_vel_next;
-    st->pf_acc = pf_acc_next;
-    st->trim = trim_next;
-    st->th_prev = th_prev_next;
-    st->f_prev = f_prev_next;
-    st->anchor = anchor_next;
-    st->dev_count = dev_count_next;
-    st->xi = xi_next;
-    out->torque = y_torque;
-    out->theta_d = y_theta_d;
-    out->error = y_error;
-    out->status = status | (y_encoder_fault ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (y_load_cell_fault ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (y_saturated ? ASMCGEN_STATUS_SATURATED : 0u) | (y_force_deviation ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
 }

@@ -141,7 +141,6 @@ void smc_reset(smc_state_t *st, const smc_input_t *in)
     st->ie = r_ie;
     st->ready = true;
 }
-
 void smc_step(smc_state_t *st, const smc_input_t *in,
               smc_output_t *out)
 {
@@ -174,50 +173,82 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
         if (g.force < -100.0f) { g.force = -100.0f; status = ASMCGEN_STATUS_INPUT_RANGE; }
         else if (g.force > 1000.0f) { g.force = 1000.0f; status = ASMCGEN_STATUS_INPUT_RANGE; }
     }
-    /* Outputs from the present state and inputs, then the next state. */
+    /* Outputs from the present state and inputs, then the next state: the supervisor's
+     * decisions taken once (a fault holds the law's states: nothing to compute or store for
+     * them), then the path of the outcome. Each path ends with one test for what it stores
+     * and the torque (the other outputs come from the present state, tested when it was
+     * stored, and the clamped inputs; a held state is the present one): a sum with a NaN or
+     * an infinity in it is not finite (NaN and infinity propagate through the additions
+     * whatever their order); finite terms of the size a state can reach cannot overflow it.
+     * The outputs are written before the stores (some are the present state). */
     const float w0 = -g.theta;
     const float w1 = st->pf_pos + st->trim;
     const float w2 = w0 + w1;
     const float w3 = p->c1*st->ie + p->c2*w2 - g.omega + st->pf_vel;
-    const float w4 = p->c0*g.omega + p->c3*w2 + p->c4*st->pf_vel + p->inertia*st->pf_acc + smc_mulsgn(p->k_sw, w3);
     const float w5 = smc_abs(g.force - g.force_ref);
     const bool y_encoder_fault = smc_abs(st->th_prev + w0) > p->jump_max;
     const bool y_load_cell_fault = g.force == st->f_prev && smc_abs(smc_max(0.0f, st->anchor) - smc_max(0.0f, g.theta)) > p->stuck_angle;
-    const bool y_saturated = (!y_encoder_fault) && smc_abs(w4) > p->torque_limit;
     const bool y_force_deviation = st->dev_count > p->c5 && w5 > p->dev_band;
-    const float y_torque = ((y_encoder_fault) ? (0.0f) : (smc_min(p->torque_limit, smc_max(-p->torque_limit, w4))));
-    const float y_theta_d = w1;
-    const float y_error = w2;
-    const float y_s = w3;
-    const float pf_pos_next = ((y_encoder_fault) ? (st->pf_pos) : (p->c6*st->pf_pos + p->c7*st->pf_acc + p->c8*st->pf_vel + p->c9*g.force_ref));
-    const float pf_vel_next = ((y_encoder_fault) ? (st->pf_vel) : (p->c10*st->pf_vel + p->c11*st->pf_acc - p->c12*st->pf_pos + p->c13*g.force_ref));
-    const float pf_acc_next = ((y_encoder_fault) ? (st->pf_acc) : (p->c14*st->pf_acc - p->c15*st->pf_vel - p->c16*st->pf_pos + p->c17*g.force_ref));
-    const float trim_next = ((y_encoder_fault || y_load_cell_fault || y_saturated) ? (st->trim) : (smc_min(p->trim_max, smc_max(-p->trim_max, p->c18*smc_max(0.0f, st->pf_pos) - p->c19*g.force + st->trim))));
-    const float th_prev_next = ((y_encoder_fault) ? (st->th_prev) : (g.theta));
-    const float f_prev_next = g.force;
     const float anchor_next = ((st->f_prev == g.force) ? (st->anchor) : (g.theta));
     const float dev_count_next = smc_min(p->dev_samples, smc_max(0.0f, ((p->dev_band < w5) ? (st->dev_count + 1.0f) : (0.0f))));
-    const float ie_next = ((y_encoder_fault || y_saturated || p->s_band < smc_abs(w3)) ? (st->ie) : (p->Ts*w2 + st->ie));
-    /* One test for what the step stores and the torque (the other outputs come from the
-     * present state, tested when it was stored, and the clamped inputs): a sum with a NaN or
-     * an infinity in it is not finite (NaN and infinity propagate through the additions
-     * whatever their order); finite terms of the size a state can reach cannot overflow it. */
-    if (!smc_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + trim_next + dev_count_next + ie_next)) {
-        smc_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
-        return;
+    if (y_encoder_fault) {
+        if (!smc_finite(dev_count_next)) {
+            smc_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
+            return;
+        }
+        out->torque = 0.0f;
+        out->theta_d = w1;
+        out->error = w2;
+        out->s = w3;
+        st->f_prev = g.force;
+        st->anchor = anchor_next;
+        st->dev_count = dev_count_next;
+        out->status = status | ASMCGEN_STATUS_ENCODER_FAULT | (y_load_cell_fault ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (y_force_deviation ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
+    } else {
+        const float w4 = p->c0*g.omega + p->c3*w2 + p->c4*st->pf_vel + p->inertia*st->pf_acc + smc_mulsgn(p->k_sw, w3);
+        const bool y_saturated = smc_abs(w4) > p->torque_limit;
+        const float pf_pos_next = p->c6*st->pf_pos + p->c7*st->pf_acc + p->c8*st->pf_vel + p->c9*g.force_ref;
+        const float pf_vel_next = p->c10*st->pf_vel + p->c11*st->pf_acc - p->c12*st->pf_pos + p->c13*g.force_ref;
+        const float pf_acc_next = p->c14*st->pf_acc - p->c15*st->pf_vel - p->c16*st->pf_pos + p->c17*g.force_ref;
+        if (y_saturated) {
+            const float y_torque = smc_min(p->torque_limit, smc_max(-p->torque_limit, w4));
+            if (!smc_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + dev_count_next)) {
+                smc_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
+                return;
+            }
+            out->torque = y_torque;
+            out->theta_d = w1;
+            out->error = w2;
+            out->s = w3;
+            st->pf_pos = pf_pos_next;
+            st->pf_vel = pf_vel_next;
+            st->pf_acc = pf_acc_next;
+            st->th_prev = g.theta;
+            st->f_prev = g.force;
+            st->anchor = anchor_next;
+            st->dev_count = dev_count_next;
+            out->status = status | (y_load_cell_fault ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | ASMCGEN_STATUS_SATURATED | (y_force_deviation ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
+        } else {
+            const float trim_next = ((y_load_cell_fault) ? (st->trim) : (smc_min(p->trim_max, smc_max(-p->trim_max, p->c18*smc_max(0.0f, st->pf_pos) - p->c19*g.force + st->trim))));
+            const float ie_next = ((p->s_band < smc_abs(w3)) ? (st->ie) : (p->Ts*w2 + st->ie));
+            if (!smc_finite(w4 + pf_pos_next + pf_vel_next + pf_acc_next + trim_next + dev_count_next + ie_next)) {
+                smc_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
+                return;
+            }
+            out->torque = w4;
+            out->theta_d = w1;
+            out->error = w2;
+            out->s = w3;
+            st->pf_pos = pf_pos_next;
+            st->pf_vel = pf_vel_next;
+            st->pf_acc = pf_acc_next;
+            st->trim = trim_next;
+            st->th_prev = g.theta;
+            st->f_prev = g.force;
+            st->anchor = anchor_next;
+            st->dev_count = dev_count_next;
+            st->ie = ie_next;
+            out->status = status | (y_load_cell_fault ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (y_force_deviation ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
+        }
     }
-    st->pf_pos = pf_pos_next;
-    st->pf_vel = pf_vel_next;
-    st->pf_acc = pf_acc_next;
-    st->trim = trim_next;
-    st->th_prev = th_prev_next;
-    st->f_prev = f_prev_next;
-    st->anchor = anchor_next;
-    st->dev_count = dev_count_next;
-    st->ie = ie_next;
-    out->torque = y_torque;
-    out->theta_d = y_theta_d;
-    out->error = y_error;
-    out->s = y_s;
-    out->status = status | (y_encoder_fault ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (y_load_cell_fault ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (y_saturated ? ASMCGEN_STATUS_SATURATED : 0u) | (y_force_deviation ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
 }
