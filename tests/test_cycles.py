@@ -48,6 +48,9 @@ COMMON = {
     "sdiv": "sdiv r0, r1, r2",
     "udiv": "udiv r0, r1, r2",
     "flash": "ldr r0, 1f\n b 2f\n .balign 4\n1: .word 0x12345678\n2: nop",
+    # a conditional load from flash in an IT block, then an instruction after the block
+    "it_flash": "adr r1, 1f\n cmp r0, #1\n itt eq\n ldreq r2, [r1]\n addeq r2, #1\n"
+                " adds r3, r2, #0\n b 2f\n .balign 4\n1: .word 41\n2: nop",
 }
 M0P = {
     "adds_loop": COMMON["adds_loop"],
@@ -253,6 +256,19 @@ def test_flash_wait_states(emus, core):
     assert (c.flash_reads, c.flash_fetches) == (1, 1)
     assert c.at(5) - c.at(0) == 2 * 5
     assert e.uc.reg_read(e.A.UC_ARM_REG_R0) == 0x12345678
+
+
+@pytest.mark.parametrize("core", V7M)
+def test_flash_read_in_an_it_block(emus, core):
+    """A load from flash inside an IT block is counted once when its slot executes, not when
+    it is skipped, and the code after the block runs (the loads are counted from their
+    decode: a Unicorn memory hook loses the IT state in some such blocks, unicorn#2309)."""
+    e = emus[core]
+    _, c, _ = run(e, "it_flash", 1)
+    assert e.uc.reg_read(e.A.UC_ARM_REG_R3) == 42
+    assert (c.flash_reads, c.flash_fetches) == (1, 1)
+    _, c, _ = run(e, "it_flash", 0)  # the slots skipped: nothing read
+    assert c.flash_reads == 0
 
 
 def test_unknown_instruction_is_refused():
