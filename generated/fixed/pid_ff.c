@@ -56,7 +56,7 @@ void pid_ff_init(pid_ff_state_t *st, const pid_ff_params_t *p)
 void pid_ff_reset(pid_ff_state_t *st, const pid_ff_input_t *in)
 {
     const pid_ff_params_t *p = st->p;
-    if (p == NULL) {
+    if (st->p == NULL) {
         st->ready = false;
         return;
     }
@@ -113,8 +113,10 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
         in_force = (in_force < -209715200) ? -209715200 : 2097152000;
         status = ASMCGEN_STATUS_INPUT_RANGE;
     }
-    /* Outputs from the present state and inputs, then the next state: each output is stored
-     * once computed, each state once nothing reads its present value any more. */
+    /* Outputs from the present state and inputs, then the next state: the supervisor's
+     * decisions taken once (a fault holds the law's states: nothing to compute or store for
+     * them), then the path of the outcome; each output is stored once computed, each state
+     * once nothing reads its present value any more. */
     const int32_t t16 = asmcgen_rsr32(st->pf_pos, 1);
     const int32_t t17 = asmcgen_rsr32(st->trim, 4);
     const int32_t t18 = t16 + t17;
@@ -123,12 +125,11 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
     const int32_t t20 = asmcgen_rsr32_small(in_theta, 2);
     const int32_t t21 = - t20 + t16 + t17;
     out->error = t21;
-    const int32_t t35 = asmcgen_rsr32(st->xi, 4);
-    const int32_t t36 = asmcgen_rsr64_hi(asmcgen_lsl64((int64_t)t35, 32) + asmcgen_mul64(p->c0, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_mul64(p->kp, t21) + asmcgen_mul64(p->neg_kd, in_omega)); /* in range by construction */
     const int32_t t37 = asmcgen_rsr32_small(in_force, 1);
     const int32_t t38 = asmcgen_rsr32_small(in_force_ref, 1);
     const int32_t t39 = t37 - t38;
     const int32_t t40 = asmcgen_abs32(t39);
+    const bool t69 = t40 > p->dev_band;
     const int32_t t41 = asmcgen_rsr32(st->th_prev, 1);
     const int32_t t42 = t41 - t19;
     const int32_t t43 = asmcgen_abs32(t42);
@@ -142,64 +143,67 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
     const int32_t t53 = asmcgen_abs32(t52);
     const bool t56 = t53 > p->stuck_angle;
     const bool t57 = t47 && t56;
-    const bool t58 = !t46;
-    const int32_t t59 = asmcgen_abs32(t36);
-    const bool t62 = t59 > p->torque_limit;
-    const bool t63 = t58 && t62;
-    const bool t66 = st->dev_count > p->c1;
-    const bool t69 = t40 > p->dev_band;
-    const bool t70 = t66 && t69;
-    const int32_t t72 = -2097152;
-    const int32_t t73 = asmcgen_max_i32(t72, t36);
-    const int32_t t74 = asmcgen_min_i32(p->torque_limit, t73);
-    const int32_t t75 = 0;
-    const int32_t t76 = t46 ? t75 : t74;
-    out->torque = t76;
-    const int32_t t93 = -266794;
-    const int32_t t95 = asmcgen_rsr64_hi(asmcgen_mul64(t93, st->pf_pos) + asmcgen_mul64(p->c3, st->pf_acc) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c5, in_force_ref), 1)); /* in range by construction */
-    const int32_t t96 = asmcgen_rsr32_small(t95, 5);
-    const int32_t t97 = asmcgen_add_sat32(st->pf_pos, t96);
-    const int32_t t98 = t46 ? st->pf_pos : t97;
-    const int32_t t118 = -40152465;
-    const int32_t t121 = asmcgen_rsr64_hi(asmcgen_mul64(t118, st->pf_vel) + asmcgen_mul64(p->c7, st->pf_acc) + asmcgen_mul64(p->c9, in_force_ref) + asmcgen_mul64(p->neg_c8, st->pf_pos)); /* in range by construction */
-    const int32_t t122 = asmcgen_rsr32_small(t121, 4);
-    const int32_t t123 = asmcgen_add_sat32(st->pf_vel, t122);
-    const int32_t t124 = t46 ? st->pf_vel : t123;
-    const int32_t t145 = -1010514823;
-    const int32_t t149 = asmcgen_rsr64_hi(asmcgen_mul64(t145, st->pf_acc) + asmcgen_mul64(p->c13, in_force_ref) + asmcgen_mul64(p->neg_c11, st->pf_vel) + asmcgen_mul64(p->neg_c12, st->pf_pos)); /* in range by construction */
-    st->pf_vel = t124;
-    const int32_t t150 = asmcgen_rsr32_small(t149, 2);
-    const int32_t t151 = asmcgen_add_sat32(st->pf_acc, t150);
-    const int32_t t152 = t46 ? st->pf_acc : t151;
-    st->pf_acc = t152;
-    const int32_t t156 = -1288490189;
-    const int32_t t158 = 0;
-    const int32_t t159 = asmcgen_max_i32(t158, st->pf_pos);
-    st->pf_pos = t98;
-    const int32_t t171 = asmcgen_rsr64_hi(asmcgen_mul64(p->c14, t159) + asmcgen_mul64(p->neg_c15, in_force)); /* in range by construction */
-    const int32_t t172 = asmcgen_rsr32_small(t171, 2);
-    const int32_t t173 = asmcgen_add_sat32(st->trim, t172);
-    const int32_t t174 = asmcgen_max_i32(t156, t173);
-    const int32_t t175 = asmcgen_min_i32(p->trim_max, t174);
-    const bool t176 = t46 || t57 || t63;
-    const int32_t t177 = t176 ? st->trim : t175;
-    st->trim = t177;
-    const int32_t t178 = t46 ? st->th_prev : in_theta;
-    st->th_prev = t178;
+    status |= t57 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u;
     const int32_t t179 = t47 ? st->anchor : in_theta;
     st->anchor = t179;
-    const int32_t t182 = 0;
+    const bool t66 = st->dev_count > p->c1;
+    const bool t70 = t66 && t69;
+    status |= t70 ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u;
     const int32_t t183 = 2097152;
     const int32_t t187 = asmcgen_add_sat32(st->dev_count, t183);
+    const int32_t t182 = 0;
     const int32_t t188 = t69 ? t187 : t182;
     const int32_t t189 = asmcgen_max_i32(t182, t188);
     const int32_t t190 = asmcgen_min_i32(p->dev_samples, t189);
     st->dev_count = t190;
-    const int32_t t197 = asmcgen_rsr64_hi(asmcgen_mul64(p->c16, t21)); /* in range by construction */
-    const int32_t t198 = asmcgen_rsr32_small(t197, 3);
-    const int32_t t199 = asmcgen_add_sat32(st->xi, t198);
-    const bool t200 = t46 || t63;
-    const int32_t t201 = t200 ? st->xi : t199;
-    st->xi = t201;
-    out->status = status | (t46 ? ASMCGEN_STATUS_ENCODER_FAULT : 0u) | (t57 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (t63 ? ASMCGEN_STATUS_SATURATED : 0u) | (t70 ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
+    if (t46) {
+        const int32_t t75 = 0;
+        out->torque = t75;
+        out->status = status | ASMCGEN_STATUS_ENCODER_FAULT;
+    } else {
+        st->th_prev = in_theta;
+        const int32_t t35 = asmcgen_rsr32(st->xi, 4);
+        const int32_t t36 = asmcgen_rsr64_hi(asmcgen_lsl64((int64_t)t35, 32) + asmcgen_mul64(p->c0, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_mul64(p->kp, t21) + asmcgen_mul64(p->neg_kd, in_omega)); /* in range by construction */
+        const int32_t t59 = asmcgen_abs32(t36);
+        const bool t62 = t59 > p->torque_limit;
+        const int32_t t72 = -2097152;
+        const int32_t t73 = asmcgen_max_i32(t72, t36);
+        const int32_t t74 = asmcgen_min_i32(p->torque_limit, t73);
+        out->torque = t74;
+        const int32_t t93 = -266794;
+        const int32_t t95 = asmcgen_rsr64_hi(asmcgen_mul64(t93, st->pf_pos) + asmcgen_mul64(p->c3, st->pf_acc) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c5, in_force_ref), 1)); /* in range by construction */
+        const int32_t t96 = asmcgen_rsr32_small(t95, 5);
+        const int32_t t97 = asmcgen_add_sat32(st->pf_pos, t96);
+        const int32_t t118 = -40152465;
+        const int32_t t121 = asmcgen_rsr64_hi(asmcgen_mul64(t118, st->pf_vel) + asmcgen_mul64(p->c7, st->pf_acc) + asmcgen_mul64(p->c9, in_force_ref) + asmcgen_mul64(p->neg_c8, st->pf_pos)); /* in range by construction */
+        const int32_t t122 = asmcgen_rsr32_small(t121, 4);
+        const int32_t t123 = asmcgen_add_sat32(st->pf_vel, t122);
+        const int32_t t145 = -1010514823;
+        const int32_t t149 = asmcgen_rsr64_hi(asmcgen_mul64(t145, st->pf_acc) + asmcgen_mul64(p->c13, in_force_ref) + asmcgen_mul64(p->neg_c11, st->pf_vel) + asmcgen_mul64(p->neg_c12, st->pf_pos)); /* in range by construction */
+        st->pf_vel = t123;
+        const int32_t t150 = asmcgen_rsr32_small(t149, 2);
+        const int32_t t151 = asmcgen_add_sat32(st->pf_acc, t150);
+        st->pf_acc = t151;
+        if (t62) {
+            st->pf_pos = t97;
+            out->status = status | ASMCGEN_STATUS_SATURATED;
+        } else {
+            const int32_t t197 = asmcgen_rsr64_hi(asmcgen_mul64(p->c16, t21)); /* in range by construction */
+            const int32_t t198 = asmcgen_rsr32_small(t197, 3);
+            const int32_t t199 = asmcgen_add_sat32(st->xi, t198);
+            st->xi = t199;
+            const int32_t t158 = 0;
+            const int32_t t159 = asmcgen_max_i32(t158, st->pf_pos);
+            st->pf_pos = t97;
+            const int32_t t171 = asmcgen_rsr64_hi(asmcgen_mul64(p->c14, t159) + asmcgen_mul64(p->neg_c15, in_force)); /* in range by construction */
+            const int32_t t172 = asmcgen_rsr32_small(t171, 2);
+            const int32_t t173 = asmcgen_add_sat32(st->trim, t172);
+            const int32_t t156 = -1288490189;
+            const int32_t t174 = asmcgen_max_i32(t156, t173);
+            const int32_t t175 = asmcgen_min_i32(p->trim_max, t174);
+            const int32_t t177 = t57 ? st->trim : t175;
+            st->trim = t177;
+            out->status = status;
+        }
+    }
 }
