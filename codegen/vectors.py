@@ -332,17 +332,26 @@ def fixed_guard_cases(params: Params, name: str, prog, evidence: Evidence) -> li
 
 
 def vector_table(system_outputs: list[str], system_states: list[str], cases: list[Case],
-                 rtol: float) -> dict[str, Any]:
+                 rtol: float, floor: dict[str, Any] | None = None) -> dict[str, Any]:
     """Plain data for the vectors template: rows and per-signal tolerances (``rtol``: the back
     end's per-step tolerance relative to each signal's largest finite magnitude over the
-    cases; the guard cases get their own, from their own magnitudes)."""
+    cases). The guard cases get their own, from their own magnitudes (a clamped input reaches
+    values the golden cases do not), never below the golden cases' (``floor``, their table):
+    the guard cases all start from one closed-loop sample, where a signal can be far smaller
+    than the rounding of what it is computed from (an integral of e near 0, its increment
+    Ts e carrying the rounding of theta_d - theta)."""
 
     def scale(values):
         m = max((abs(v) for v in values if math.isfinite(v)), default=0.0)
         return m if m > 0 else 1.0
 
-    out_tol = [rtol * scale(c.outputs[o] for c in cases) for o in system_outputs]
-    state_tol = [rtol * scale(c.next_state[s] for c in cases) for s in system_states]
+    def at_least(tols, key):
+        return tols if floor is None else [max(a, b) for a, b in zip(tols, floor[key])]
+
+    out_tol = at_least([rtol * scale(c.outputs[o] for c in cases) for o in system_outputs],
+                       "output_tol")
+    state_tol = at_least([rtol * scale(c.next_state[s] for c in cases) for s in system_states],
+                         "state_tol")
     return {"rtol": rtol, "output_tol": out_tol, "state_tol": state_tol, "rows": [
         {"inputs": [c.inputs[k] for k in ("theta", "omega", "force_ref", "force")],
          "state": [c.state[s] for s in system_states],

@@ -168,9 +168,20 @@ def test_closed_loop_against_float64(params, name):
     for key in ("ss_rms_error_n", "ss_mean_error_n"):
         assert abs(mx[key] - mf[key]) <= max(0.05 * abs(mf[key]), q_force), key
     # The peak of a chattering signal is its largest excursion, which moves by more than a
-    # count whenever a switching decision differs (SMC: 0.040 N float64, 0.027 N fixed). What
-    # must hold is that fixed point does not make it worse.
-    assert mx["ss_peak_error_n"] <= mf["ss_peak_error_n"] + max(0.05 * mf["ss_peak_error_n"], q_force)
+    # count whenever a switching decision differs, and with the load-cell trim (on by default)
+    # it is the largest excursion of the load-cell noise fed back: from one noise draw it is a
+    # coin toss either way (ASMC-DOB, seeds 1-8: fixed minus float64 from -0.008 to +0.016 N).
+    # What must hold is that fixed point does not make it worse: the mean over noise seeds.
+    prog = design.fixed_program(params, name, EVIDENCE)
+
+    def peak(make, seed):
+        return trace_metrics(simulate(params, "paper-step", name, make=make, seed=seed))[
+            "ss_peak_error_n"]
+
+    seeds = range(1, 9)
+    px = np.mean([peak(lambda n, p: FixedModel(prog), s) for s in seeds])
+    pf = np.mean([peak(None, s) for s in seeds])
+    assert px <= pf + max(0.05 * pf, q_force), (px, pf)
     assert mx["settling_time_s"] == pytest.approx(mf["settling_time_s"], abs=0.005)
 
 

@@ -14,9 +14,10 @@ RAW_STEP = "controller.prefilter_bandwidth_rad_s=1000"  # a raw 300 N set-point 
 PAPER_LAW = ["trim.enabled=0", "asmc_dob.gain_leakage_per_s=0",
              "asmc_dob.integral_band_rad_s=1e6", "smc.integral_band_rad_s=1e6"]
 # (22) and (35) as printed: no trim, no band, no leakage
-# The case: the paper's law, without the load-cell trim. With the trim on (the default
-# drop) the trim integrates the approach's force error too; see docs/controllers.md.
-LAWS = {"without the trim": ["trim.enabled=0"]}
+# The case, the paper's law without the load-cell trim, and the default drop's, with it
+# (the trim integrates the force error less the angle loop's tracking error, so the approach
+# does not wind it up; see docs/controllers.md).
+LAWS = {"without the trim": ["trim.enabled=0"], "with the trim": ["trim.enabled=1"]}
 
 
 def _ss_max_error(tr) -> float:

@@ -140,7 +140,8 @@ class FloatBackend(Backend):
             guards = guard_cases(params, name, self.unit_roundoff, self.to_type, self.max_value,
                                  evidence)
             gtable = vector_table([o["local"][2:] for o in ctx["outputs"]],
-                                  [s["name"] for s in ctx["states"]], guards, self.vector_rtol)
+                                  [s["name"] for s in ctx["states"]], guards, self.vector_rtol,
+                                  floor=table)
 
             vectors[name] = {
                 "rows": [{"inputs": lit(r["inputs"]), "state": lit(r["state"]),

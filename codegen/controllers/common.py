@@ -147,16 +147,27 @@ def _supervisor() -> tuple[list[StateLaw], sp.Basic, sp.Basic, sp.Basic]:
 
 
 def _trim_state() -> StateLaw:
-    """trim' = k_trim (max(theta_d_prefilter, 0) - F_meas / (K_c b/2pi)): integral of the force
-    error in angle units; frozen while the torque saturates, on an encoder or load-cell fault,
-    kept within +-trim_max.
+    """trim' = k_trim (max(theta - trim, 0) - F_meas / (K_c b/2pi)): the integral of the force
+    error in angle units, the force asked for taken at the reference less the angle loop's own
+    tracking error (pf - e = theta - trim, e = theta_d - theta); frozen while the torque
+    saturates, on an encoder or load-cell fault, kept within +-trim_max.
 
-    The force the prefiltered reference asks for is K_c b/2pi max(theta_d, 0): a reference
-    above first contact (theta_d < 0, a bumpless start in free air) asks for no force, not a
-    negative one, which no contact can give. Without the clip the trim would wind up during
-    every free-air approach (-0.35 rad, 88 N, from 0.4 rad above contact) and delay contact."""
+    The tracking error is the part of the force error that the angle loop removes by itself;
+    the trim integrates only the rest, the error of the nominal contact model: in contact the
+    integrand is theta - F_meas / (K_c b/2pi) - trim, the model error seen at the measured
+    angle less the trim. Integrating the prefiltered reference pf instead (issue 6) wound the
+    trim up during the approach of a raw set-point jump (a 40 N overshoot that took the steady
+    window to decay: SMC ended 0.23 N off); at rest (e = 0: every law has integral action) the
+    two are the same, so the set-point is reached exactly. An encoder slip shows in theta at
+    once.
+
+    A reference above first contact (theta - trim < 0: a bumpless start or an approach in free
+    air) asks for no force, not a negative one, which no contact can give. Without the clip the
+    trim would wind up during every free-air approach (-0.35 rad, 88 N, from 0.4 rad above
+    contact) and delay contact."""
+    asked = sp.Max(theta - sym("trim"), sp.S.Zero)
     return StateLaw(Signal("trim", "rad", "load-cell trim of the angle reference"),
-                    sym("k_trim") * (sp.Max(pf_pos, sp.S.Zero) - force / k_lin), sp.S.Zero,
+                    sym("k_trim") * (asked - force / k_lin), sp.S.Zero,
                     freeze=sp.Or(y_saturated, y_encoder_fault, y_load_cell_fault),
                     clamp=(-sym("trim_max"), sym("trim_max")))
 

@@ -44,7 +44,7 @@ class ASMCDOB(SMC):
         k = self.k
         u, sat = self._saturate(u_eq + td_hat + k * _sign(s))  # (33)
 
-        self._advance_reference(force_ref, force, sat)
+        self._advance_reference(theta, force_ref, force, sat)
         # Observer (30): z' = -L Td_hat + L (u - B w) = -L z + g, fed the applied torque.
         g = L * L * A * omega + L * (u - B * omega)
         if self._enc:

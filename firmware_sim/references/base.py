@@ -220,17 +220,19 @@ class ReferenceBase:
         pos, vel, acc = self.pf
         return pos + self.trim, vel, acc
 
-    def _advance_reference(self, force_ref: float, force: float, saturated: bool) -> None:
-        """Next prefilter state, and the trim: the force error in angle units (the prefiltered
-        reference clipped at first contact against the reading) integrated, frozen while
-        saturated or the load cell is stuck, kept within +-trim_max. Both are held on an
-        encoder fault."""
+    def _advance_reference(self, theta: float, force_ref: float, force: float,
+                           saturated: bool) -> None:
+        """Next prefilter state, and the trim: the force error in angle units integrated, the
+        force asked for taken at the prefiltered reference less the tracking error (pf - e =
+        theta - trim) and clipped at first contact, against the reading; frozen while saturated
+        or the load cell is stuck, kept within +-trim_max. Both are held on an encoder fault."""
         if self._enc:
             return
         if self.trim_on and not saturated and not self._lc:
-            # the reference asks for no force above first contact (pf < 0), never a negative one
-            demanded = max(self.pf[0], 0.0)
-            t = self.trim + self.ts * self.k_trim * (demanded - force / self.force_per_rad)
+            # what the angle loop has not yet tracked is its own to correct, not the trim's;
+            # above first contact the reference asks for no force, never a negative one
+            asked = max(theta - self.trim, 0.0)
+            t = self.trim + self.ts * self.k_trim * (asked - force / self.force_per_rad)
             self.trim = min(max(t, -self.trim_max), self.trim_max)
         self.pf = self.prefilter.advance(self.pf, force_ref / self.force_per_rad)
 

@@ -41,7 +41,7 @@ class PID(ReferenceBase):
         e = pos - theta
         e_dot = vel - omega
         u, sat = self._saturate(self.kp * e + self.xi + self.kd * e_dot)
-        self._advance_reference(force_ref, force, sat)
+        self._advance_reference(theta, force_ref, force, sat)
         if not self._held(sat):
             self.xi += self.ts * self.ki * e
         nan = math.nan

@@ -39,7 +39,7 @@ class PIDFF(ReferenceBase):
         e_dot = vel - omega
         feed_forward = self.A * acc + self.B * vel
         u, sat = self._saturate(feed_forward + self.kp * e + self.xi + self.kd * e_dot)
-        self._advance_reference(force_ref, force, sat)
+        self._advance_reference(theta, force_ref, force, sat)
         if not self._held(sat):
             self.xi += self.ts * self.ki * e
         nan = math.nan

@@ -42,7 +42,7 @@ class SMC(ReferenceBase):
     def _step(self, theta: float, omega: float, force_ref: float, force: float) -> Output:
         pos, e, _, s, u_eq = self._surface(theta, omega)
         u, sat = self._saturate(u_eq + self.k_sw * _sign(s))  # (26)
-        self._advance_reference(force_ref, force, sat)
+        self._advance_reference(theta, force_ref, force, sat)
         if not self._held(sat) and abs(s) <= self.s_band:  # conditional integration
             self.ie += self.ts * e
         st = self._status(sat)

@@ -34,6 +34,8 @@ SURFACE = (("process.tow_step_height_um", 25.0), ("process.eccentricity_um", 10.
 # an industrial PC (the paper's IPC-610 with PCI I/O cards): 4 ms, one sample late, 12-bit D/A
 IPC_SAMPLE_S = 0.004
 IPC_PLANT = (("drive.command_delay_samples", 1), ("drive.torque_quantum_nm", 16.0 / 4096))
+# a raw set-point jump: the prefilter opened to 1000 rad/s
+RAW_STEP = (("controller.prefilter_bandwidth_rad_s", 1000.0),)
 
 
 @dataclass(frozen=True)
@@ -81,7 +83,10 @@ SCENARIOS: tuple[StudyScenario, ...] = (
                   controller=(("controller.sample_time_s", IPC_SAMPLE_S),), plant=IPC_PLANT),
     StudyScenario("raw-step",
                   "a raw 300 N set-point jump (prefilter at 1000 rad/s) on the nominal plant "
-                  "(trim off)", 0, controller=(("controller.prefilter_bandwidth_rad_s", 1000.0),)),
+                  "(trim off)", 0, controller=RAW_STEP),
+    StudyScenario("raw-step-trim",
+                  "the raw 300 N set-point jump with the load-cell trim on (the default drop's "
+                  "law)", 1, controller=RAW_STEP),
 )
 
 

@@ -215,7 +215,7 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
     const float pf_pos_next = ((y_encoder_fault) ? (st->pf_pos) : (p->c10*g.force_ref + p->c7*st->pf_pos + p->c8*st->pf_acc + p->c9*st->pf_vel));
     const float pf_vel_next = ((y_encoder_fault) ? (st->pf_vel) : (p->c11*st->pf_vel + p->c12*st->pf_acc - p->c13*st->pf_pos + p->c14*g.force_ref));
     const float pf_acc_next = ((y_encoder_fault) ? (st->pf_acc) : (p->c15*st->pf_acc - p->c16*st->pf_vel - p->c17*st->pf_pos + p->c18*g.force_ref));
-    const float trim_next = ((y_encoder_fault || y_load_cell_fault || y_saturated) ? (st->trim) : (asmc_dob_min(p->trim_max, asmc_dob_max(-p->trim_max, p->c19*asmc_dob_max(0.0f, st->pf_pos) - p->c20*g.force + st->trim))));
+    const float trim_next = ((y_encoder_fault || y_load_cell_fault || y_saturated) ? (st->trim) : (asmc_dob_min(p->trim_max, asmc_dob_max(-p->trim_max, p->c19*asmc_dob_max(0.0f, g.theta - st->trim) - p->c20*g.force + st->trim))));
     const float th_prev_next = ((y_encoder_fault) ? (st->th_prev) : (g.theta));
     const float f_prev_next = g.force;
     const float anchor_next = ((st->f_prev == g.force) ? (st->anchor) : (g.theta));

@@ -180,7 +180,7 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     const float pf_pos_next = ((y_encoder_fault) ? (st->pf_pos) : (p->c1*st->pf_pos + p->c2*st->pf_acc + p->c3*st->pf_vel + p->c4*g.force_ref));
     const float pf_vel_next = ((y_encoder_fault) ? (st->pf_vel) : (p->c5*st->pf_vel + p->c6*st->pf_acc - p->c7*st->pf_pos + p->c8*g.force_ref));
     const float pf_acc_next = ((y_encoder_fault) ? (st->pf_acc) : (-p->c10*st->pf_vel - p->c11*st->pf_pos + p->c12*g.force_ref + p->c9*st->pf_acc));
-    const float trim_next = ((y_encoder_fault || y_load_cell_fault || y_saturated) ? (st->trim) : (pid_min(p->trim_max, pid_max(-p->trim_max, p->c13*pid_max(0.0f, st->pf_pos) - p->c14*g.force + st->trim))));
+    const float trim_next = ((y_encoder_fault || y_load_cell_fault || y_saturated) ? (st->trim) : (pid_min(p->trim_max, pid_max(-p->trim_max, p->c13*pid_max(0.0f, g.theta - st->trim) - p->c14*g.force + st->trim))));
     const float th_prev_next = ((y_encoder_fault) ? (st->th_prev) : (g.theta));
     const float f_prev_next = g.force;
     const float anchor_next = ((st->f_prev == g.force) ? (st->anchor) : (g.theta));

@@ -182,7 +182,7 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
     const float pf_pos_next = ((y_encoder_fault) ? (st->pf_pos) : (p->c2*st->pf_pos + p->c3*st->pf_acc + p->c4*st->pf_vel + p->c5*g.force_ref));
     const float pf_vel_next = ((y_encoder_fault) ? (st->pf_vel) : (p->c6*st->pf_vel + p->c7*st->pf_acc - p->c8*st->pf_pos + p->c9*g.force_ref));
     const float pf_acc_next = ((y_encoder_fault) ? (st->pf_acc) : (p->c10*st->pf_acc - p->c11*st->pf_vel - p->c12*st->pf_pos + p->c13*g.force_ref));
-    const float trim_next = ((y_encoder_fault || y_load_cell_fault || y_saturated) ? (st->trim) : (pid_ff_min(p->trim_max, pid_ff_max(-p->trim_max, p->c14*pid_ff_max(0.0f, st->pf_pos) - p->c15*g.force + st->trim))));
+    const float trim_next = ((y_encoder_fault || y_load_cell_fault || y_saturated) ? (st->trim) : (pid_ff_min(p->trim_max, pid_ff_max(-p->trim_max, p->c14*pid_ff_max(0.0f, g.theta - st->trim) - p->c15*g.force + st->trim))));
     const float th_prev_next = ((y_encoder_fault) ? (st->th_prev) : (g.theta));
     const float f_prev_next = g.force;
     const float anchor_next = ((st->f_prev == g.force) ? (st->anchor) : (g.theta));

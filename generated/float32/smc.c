@@ -192,7 +192,7 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
     const float pf_pos_next = ((y_encoder_fault) ? (st->pf_pos) : (p->c6*st->pf_pos + p->c7*st->pf_acc + p->c8*st->pf_vel + p->c9*g.force_ref));
     const float pf_vel_next = ((y_encoder_fault) ? (st->pf_vel) : (p->c10*st->pf_vel + p->c11*st->pf_acc - p->c12*st->pf_pos + p->c13*g.force_ref));
     const float pf_acc_next = ((y_encoder_fault) ? (st->pf_acc) : (p->c14*st->pf_acc - p->c15*st->pf_vel - p->c16*st->pf_pos + p->c17*g.force_ref));
-    const float trim_next = ((y_encoder_fault || y_load_cell_fault || y_saturated) ? (st->trim) : (smc_min(p->trim_max, smc_max(-p->trim_max, p->c18*smc_max(0.0f, st->pf_pos) - p->c19*g.force + st->trim))));
+    const float trim_next = ((y_encoder_fault || y_load_cell_fault || y_saturated) ? (st->trim) : (smc_min(p->trim_max, smc_max(-p->trim_max, p->c18*smc_max(0.0f, g.theta - st->trim) - p->c19*g.force + st->trim))));
     const float th_prev_next = ((y_encoder_fault) ? (st->th_prev) : (g.theta));
     const float f_prev_next = g.force;
     const float anchor_next = ((st->f_prev == g.force) ? (st->anchor) : (g.theta));
