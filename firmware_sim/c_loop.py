@@ -21,6 +21,7 @@ import importlib.util
 import math
 import sys
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -42,10 +43,11 @@ PLANT_FIELDS = ("inv_inertia", "damping", "r", "fc", "inv_vs", "kc", "cc", "inv_
                 "tow_e", "tow_t0", "k_change", "k_t0", "k_ramp", "quantum")
 
 
-def plant_rhs_c() -> tuple[list[tuple[str, str]], str, str]:
-    """C of omega' and T_m' from the SymPy model, over pp->... and the locals h, dh (surface
-    height and rate) and ks (contact stiffness scale) of the time point: (shared
-    subexpressions as (name, C), omega', T_m')."""
+def plant_rhs() -> tuple[list[tuple[sp.Symbol, sp.Expr]], list[sp.Expr]]:
+    """omega' and T_m' of the SymPy model over the plant fields, the state (theta, omega,
+    torque), the time t, the command cmd and the locals h, dh (surface height and rate) and ks
+    (contact stiffness scale) of the time point: their common subexpressions (canonical
+    order) and the two expressions."""
     s = {n: sp.Symbol(n, real=True) for n in PLANT_FIELDS}
     theta, omega, torque, t, cmd = sp.symbols("theta omega torque t cmd", real=True)
     h, dh, ks = sp.symbols("h dh ks", real=True)
@@ -75,9 +77,15 @@ def plant_rhs_c() -> tuple[list[tuple[str, str]], str, str]:
     t_d = derived.T_d.subs({F_pn: force, f: friction}).subs(b / (2 * sp.pi), r).subs(b, 2 * sp.pi * r)
     domega = (motor + ripple + load - t_d - s["damping"] * omega) * s["inv_inertia"]
     dtorque = (cmd - torque) * s["inv_tau"]
-    shared, (domega, dtorque) = sp.cse([domega, dtorque],
-                                       symbols=sp.numbered_symbols("x", real=True),
-                                       order="canonical")
+    return sp.cse([domega, dtorque], symbols=sp.numbered_symbols("x", real=True),
+                  order="canonical")
+
+
+def plant_rhs_c() -> tuple[list[tuple[str, str]], str, str]:
+    """C of omega' and T_m' from the SymPy model, over pp->... and the locals h, dh (surface
+    height and rate) and ks (contact stiffness scale) of the time point: (shared
+    subexpressions as (name, C), omega', T_m')."""
+    shared, (domega, dtorque) = plant_rhs()
 
     class P(C99CodePrinter):
         def _print_Symbol(self, e):
@@ -109,15 +117,21 @@ def loop_context(numeric: str, controllers,
         "ctype": get_backend(numeric).ctype,
         "max_delay": MAX_DELAY_SAMPLES,
         "nhist": MAX_DELAY_SAMPLES + 1,
+        "rk4": True,  # the scalar RK4 of plant.c.j2 (the batch loop has its own)
     }
 
 
 def loop_sources(ctx: dict[str, Any]) -> tuple[str, str]:
     """(loop.c, loop.h) for a context of :func:`loop_context`; loop.h is also the cffi cdef."""
+    return loop_sources_of(LOOP_TEMPLATES, ctx)
+
+
+def loop_sources_of(templates: tuple[str, str], ctx: dict[str, Any]) -> tuple[str, str]:
+    """(source, header) of a C loop's two templates rendered from ``ctx``."""
     from codegen.generate import _environment
 
     env = _environment()
-    source, header = LOOP_TEMPLATES
+    source, header = templates
     return env.get_template(source).render(**ctx), env.get_template(header).render(**ctx)
 
 
@@ -138,6 +152,37 @@ def controller_param_values(params: Params, name: str, fields: Sequence[str],
     values = param_values(name, params)
     values = {**values, **system.coefficient_values(values)}
     return [float(values[f]) for f in fields]
+
+
+def build_module(stem: str, src: str, cdef: str, drop: Path, controllers: Sequence[str],
+                 cflags: Sequence[str], libraries: Sequence[str] = ("m",)) -> Any:
+    """The cffi module of a C loop (``stem``.c = ``src``, ``stem``.h = ``cdef``) with the drop's
+    controllers, compiled with ``cflags`` and linked with ``libraries``; cached by a hash of
+    all of them (build cache), loaded once per process."""
+    import cffi
+
+    key = "\0".join([src, str(drop), *cflags, *libraries])
+    modname = f"_asmcgen_{stem}_{hashlib.sha256(key.encode()).hexdigest()[:16]}"
+    if modname in sys.modules:
+        return sys.modules[modname]
+    outdir = DEFAULT_CACHE / modname
+    outdir.mkdir(parents=True, exist_ok=True)
+    so = sorted(outdir.glob(f"{modname}*.so"))
+    if not so:
+        ffi = cffi.FFI()
+        ffi.cdef(cdef)
+        (outdir / f"{stem}.h").write_text(cdef)
+        (outdir / f"{stem}.c").write_text(src)
+        ffi.set_source(modname, f'#include "{stem}.h"\n', sources=[str(outdir / f"{stem}.c")]
+                       + [str(drop / f"{c}.c") for c in controllers],
+                       include_dirs=[str(drop), str(outdir)],
+                       extra_compile_args=list(cflags), libraries=list(libraries))
+        so = [Path(ffi.compile(tmpdir=str(outdir)))]
+    spec = importlib.util.spec_from_file_location(modname, so[0])
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    sys.modules[modname] = mod
+    return mod
 
 
 class CLoop:
@@ -161,31 +206,8 @@ class CLoop:
         self._values: dict[tuple[str, str], Any] = {}
 
     def _build(self, drop: Path, controllers) -> Any:
-        import cffi
-
         src, cdef = loop_sources(loop_context(self.numeric, controllers, self.param_fields))
-        digest = hashlib.sha256((src + str(drop)).encode()).hexdigest()[:16]
-        modname = f"_asmcgen_loop_{digest}"
-        if modname in sys.modules:
-            return sys.modules[modname]
-        outdir = DEFAULT_CACHE / modname
-        outdir.mkdir(parents=True, exist_ok=True)
-        so = sorted(outdir.glob(f"{modname}*.so"))
-        if not so:
-            ffi = cffi.FFI()
-            ffi.cdef(cdef)
-            (outdir / "loop.h").write_text(cdef)
-            (outdir / "loop.c").write_text(src)
-            ffi.set_source(modname, '#include "loop.h"\n', sources=[str(outdir / "loop.c")]
-                           + [str(drop / f"{c}.c") for c in controllers],
-                           include_dirs=[str(drop), str(outdir)],
-                           extra_compile_args=list(HOST_CFLAGS), libraries=["m"])
-            so = [Path(ffi.compile(tmpdir=str(outdir)))]
-        spec = importlib.util.spec_from_file_location(modname, so[0])
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
-        sys.modules[modname] = mod
-        return mod
+        return build_module("loop", src, cdef, drop, controllers, HOST_CFLAGS)
 
     def controller_values(self, name: str, params: Params) -> np.ndarray:
         """The parameter struct of controller ``name`` for the nominal parameters ``params``
@@ -205,11 +227,13 @@ class CLoop:
                                         self.params["controller.sample_time_s"]), dtype=float)
         return self._values[key]
 
-    def plant_params(self, scenario: "str | Scenario", controller: str, **scale: float):
+    def plant_params(self, scenario: "str | Scenario", **scale: float
+                     ) -> tuple[dict[str, float], Scenario]:
+        """The fields of ``plant_params_t`` for a scenario and the axis scales, and the
+        scenario."""
         sc = build_scenario(scenario, self.params) if isinstance(scenario, str) else scenario
         ax = sc.plant.scaled(**scale) if scale else sc.plant
         d = sc.disturbances
-        pp = self.mod.ffi.new("plant_params_t *")
         tow = d.tow_step_m != 0.0 and d.feed_speed_m_s > 0.0
         tow_p, tow_w, tow_e = d.tow_periods_s() if tow else (1.0, 0.0, 0.0)
         values = {
@@ -240,9 +264,7 @@ class CLoop:
         }
         if d.surface_offset_m != 0.0:
             raise ValueError("the C loop has no surface offset (layup): use the Python loop")
-        for k, v in values.items():
-            setattr(pp, k, v)
-        return pp, sc
+        return {k: float(v) for k, v in values.items()}, sc
 
     def run(self, scenario: "str | Scenario", controller: str, noise_scale: float = 1.0,
             delay_samples: int = 0, encoder_scale: float = 1.0, seed: int | None = None,
@@ -267,9 +289,29 @@ class CLoop:
           ``torque_constant`` multipliers of the simulated axis (``AxisConstants.scaled``).
 
         ``torque`` is the controller's command at each sample (before the delay);
-        ``force_meas`` what the load cell reported.
+        ``status`` its status bits; ``force_meas`` what the load cell reported.
         """
-        pp, sc = self.plant_params(scenario, controller, **scale)
+        run = self.prepare(scenario, controller, noise_scale, delay_samples, encoder_scale, seed,
+                           controller_params, **scale)
+        n = run.n
+        force, torque, status = np.empty(n), np.empty(n), np.empty(n, dtype=np.uint32)
+        ffi = self.mod.ffi
+        rc = getattr(self.mod.lib, f"run_{controller}")(
+            ffi.new("plant_params_t *", run.pp), ffi.cast("double *", run.cpar.ctypes.data), n, run.ts,
+            self.substeps if substeps is None else int(substeps), run.q_enc, run.alpha,
+            ffi.cast("double *", run.noise.ctypes.data), run.f_step, run.t_step, run.delay,
+            ffi.cast("double *", force.ctypes.data), ffi.cast("double *", torque.ctypes.data),
+            ffi.cast("uint32_t *", status.ctypes.data))
+        if rc != 0:
+            raise RuntimeError(f"run_{controller} returned {rc}")
+        return run.result(force, torque, status)
+
+    def prepare(self, scenario: "str | Scenario", controller: str, noise_scale: float = 1.0,
+                delay_samples: int = 0, encoder_scale: float = 1.0, seed: int | None = None,
+                controller_params: Params | None = None, **scale: float) -> "Prepared":
+        """The inputs of one run of :meth:`run` (same arguments, checked), as the C takes
+        them: shared by the scalar loop and the batch loop (``firmware_sim.c_batch``)."""
+        pp, sc = self.plant_params(scenario, **scale)
         d = int(delay_samples) + int(sc.command_delay_samples)
         if int(delay_samples) != delay_samples or not 0 <= d <= MAX_DELAY_SAMPLES:
             raise ValueError(f"delay_samples {delay_samples!r}: expected an integer in "
@@ -286,15 +328,26 @@ class CLoop:
         alpha = math.exp(-ts / tau) if tau > 0 else 0.0
         rng = np.random.default_rng(s["noise_seed"] if seed is None else seed)
         noise = np.ascontiguousarray(rng.standard_normal(n) * s["load_cell_noise_n"] * noise_scale)
-        force = np.empty(n)
-        torque = np.empty(n)
-        ffi = self.mod.ffi
-        rc = getattr(self.mod.lib, f"run_{controller}")(
-            pp, ffi.cast("double *", cpar.ctypes.data), n, ts,
-            self.substeps if substeps is None else int(substeps), q, alpha,
-            ffi.cast("double *", noise.ctypes.data), sc.force_step_n, sc.step_time_s, d,
-            ffi.cast("double *", force.ctypes.data), ffi.cast("double *", torque.ctypes.data))
-        if rc != 0:
-            raise RuntimeError(f"run_{controller} returned {rc}")
-        return {"t": np.arange(n) * ts, "force": force, "torque": torque,
-                "force_meas": force + noise}
+        return Prepared(pp, cpar, n, ts, q, alpha, noise, float(sc.force_step_n),
+                        float(sc.step_time_s), d)
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """One run's inputs as the C loop takes them (:meth:`CLoop.prepare`)."""
+    pp: dict[str, float]  # the fields of plant_params_t
+    cpar: np.ndarray  # the controller's parameter struct values
+    n: int  # samples
+    ts: float  # sample time (s)
+    q_enc: float  # encoder quantisation step (rad)
+    alpha: float  # velocity filter pole
+    noise: np.ndarray  # load-cell noise per sample (N)
+    f_step: float
+    t_step: float
+    delay: int  # whole samples of command delay, the scenario's included
+
+    def result(self, force: np.ndarray, torque: np.ndarray,
+               status: np.ndarray) -> dict[str, np.ndarray]:
+        """The record of :meth:`CLoop.run` from the loop's outputs."""
+        return {"t": np.arange(self.n) * self.ts, "force": force, "torque": torque,
+                "status": status, "force_meas": force + self.noise}

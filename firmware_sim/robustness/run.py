@@ -1,6 +1,7 @@
 """The sweep: every controller on the same plants, plant and controller in C
-(``firmware_sim.c_loop.CLoop``, float64 drop), scenario paper-step (300 N step at 0.05 s,
-1.5 s); records and pass rates. A progress bar (tqdm) on stderr when it is a terminal."""
+(``firmware_sim.c_loop.CLoop``, float64 drop, the runs stepped together by its batch loop
+``firmware_sim.c_batch``), scenario paper-step (300 N step at 0.05 s, 1.5 s); records and pass
+rates. A progress bar (tqdm) on stderr when it is a terminal."""
 from __future__ import annotations
 
 import math
@@ -12,6 +13,7 @@ import numpy as np
 from tqdm import tqdm
 
 from codegen import controllers as registry
+from firmware_sim.c_batch import WIDTH, batch_for
 from firmware_sim.c_loop import CLoop
 from firmware_sim.metrics import step_metrics
 from firmware_sim.scenarios import build_scenario
@@ -19,6 +21,7 @@ from firmware_sim.robustness.sampling import (PERTURBATION_KEYS, UNIFORM_RANGES,
                                               criteria, distribution, perturbations)
 
 SCENARIO = "paper-step"
+CHUNK = 4 * WIDTH  # runs per call of the batch loop (the progress bar moves per call)
 # steady-state metrics of firmware_sim.metrics.step_metrics kept in each record
 RECORD_METRICS = ("ss_rms_error_n", "overshoot_pct", "settling_time_s", "chattering_tv_per_s")
 
@@ -103,16 +106,25 @@ def run_robustness(params, runs: int, seed: int = 0,
         plants = perturbations(np.random.default_rng(seed), runs)
     stream = stream if stream is not None else sys.stderr
     records: list[dict[str, Any]] = []
+    batch = batch_for(loop)
+    kwargs = [{"scenario": SCENARIO, "noise_scale": plant["noise_scale"],
+               "delay_samples": plant["delay_samples"],
+               **{k: plant[k] for k in ("inertia", "damping", "stiffness", "friction")}}
+              for plant in plants]
     with tqdm(total=runs * len(controllers), desc="robustness", unit="run", file=stream,
               disable=not (progress and _isatty(stream))) as bar:
+        # every controller on all plants through the batch loop, a few blocks per call
+        results: dict[str, list[dict[str, np.ndarray]]] = {c: [] for c in controllers}
+        for c in controllers:
+            for j in range(0, runs, CHUNK):
+                results[c] += batch.run(c, kwargs[j:j + CHUNK])
+                bar.update(len(kwargs[j:j + CHUNK]))
         for i, plant in enumerate(plants):
-            scale = {k: plant[k] for k in ("inertia", "damping", "stiffness", "friction")}
             # the force the controller steers to: with the load-cell trim the set-point itself,
             # without it the angle of the nominal contact model on this plant's stiffness
             target = fstep if trim else plant["stiffness"] * fstep
             for c in controllers:
-                r = loop.run(SCENARIO, c, noise_scale=plant["noise_scale"],
-                             delay_samples=plant["delay_samples"], **scale)
+                r = results[c][i]
                 rec: dict[str, Any] = {"run": i, "controller": c, **plant,
                                        "target_force_n": target}
                 rec.update(classify(r["t"], r["force"], target, force_step_n=fstep,
@@ -124,7 +136,6 @@ def run_robustness(params, runs: int, seed: int = 0,
                 for k in RECORD_METRICS:
                     rec[k] = _finite_or_none(m[k]) if m else None
                 records.append(rec)
-                bar.update(1)
     return {
         "scenario": SCENARIO,
         "runs": runs,

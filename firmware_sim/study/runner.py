@@ -1,6 +1,7 @@
 """The study's runs: one job per (bandwidth, controller variant), each over every scenario and
 seed (a job computes its controller's parameter structs once, so no two workers repeat that
-SymPy work), plant and controller in C (``firmware_sim.c_loop.CLoop``, float64 drop). The jobs are
+SymPy work), plant and controller in C (``firmware_sim.c_loop.CLoop``, float64 drop; a job's runs
+stepped together by its batch loop, ``firmware_sim.c_batch``). The jobs are
 independent; they run in this process (``jobs=1``), on local processes
 (``concurrent.futures.ProcessPoolExecutor``) or on a Dask cluster (``distributed``, the extra
 ``asmcgen[cluster]``). The results are put back in job order, so the outcome does not depend on
@@ -26,6 +27,7 @@ from tqdm import tqdm
 from codegen import controllers as registry
 from codegen.derive_control import derive_controller
 from codegen.params import Params
+from firmware_sim.c_batch import batch_for
 from firmware_sim.c_loop import CLoop
 from firmware_sim.physics import axis_constants
 from firmware_sim.plant import Disturbances
@@ -93,20 +95,24 @@ def run_job(job: Job) -> dict[str, list[dict[str, Any]]]:
     order."""
     if job.controller_files:
         registry.load_files(job.controller_files)
-    out: dict[str, list[dict[str, Any]]] = {}
+    # every run of the job, then one call of the batch loop per law structure and sub-steps
+    todo: dict[tuple[int, int], list[tuple[str, Scenario, dict[str, Any]]]] = {}
     for scenario in job.scenarios:
         nominal = nominal_params(scenario, job.base)
         g = gains_of(job.base, scenario)
         k = g["switching_gain_bound_unknown_nm" if job.bound_unknown else "switching_gain_nm"]
         ctrl = tuning.cell_params(nominal, job.lam, k)
-        loop = loop_for(job.base, scenario.trim)
         steps = substeps_for(ctrl["controller.sample_time_s"])
-        runs = []
         for seed in job.seeds:
             sc = build(scenario, nominal, seed)
-            r = loop.run(sc, job.controller, seed=seed, controller_params=ctrl, substeps=steps)
-            runs.append(run_metrics(r, sc.force_step_n, sc.settle_start_s, sc.events))
-        out[scenario.name] = runs
+            todo.setdefault((scenario.trim, steps), []).append(
+                (scenario.name, sc, {"scenario": sc, "seed": seed, "controller_params": ctrl}))
+    out: dict[str, list[dict[str, Any]]] = {sc.name: [] for sc in job.scenarios}
+    for (trim, steps), runs in todo.items():
+        records = batch_for(loop_for(job.base, trim)).run(job.controller,
+                                                          [kw for _, _, kw in runs], steps)
+        for (name, sc, _), r in zip(runs, records):
+            out[name].append(run_metrics(r, sc.force_step_n, sc.settle_start_s, sc.events))
     return out
 
 
@@ -145,6 +151,7 @@ def execute(jobs: Sequence[Job], n_jobs: int | None = None, dask: str | Any | No
     stream = stream if stream is not None else sys.stderr
     for trim in sorted({sc.trim for j in jobs for sc in j.scenarios}):  # before any worker
         loop = loop_for(jobs[0].base, trim)
+        batch_for(loop)  # its batch loop too: the workers find it in the build cache
         if dask is None and n_jobs != 1:  # forked workers inherit the derived laws
             for name in sorted({j.controller for j in jobs}):
                 derive_controller(name, loop.params["controller.discretisation"],
