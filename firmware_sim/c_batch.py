@@ -27,6 +27,7 @@ speed of the scalar loop or a little better.
 """
 from __future__ import annotations
 
+import itertools
 import platform
 import subprocess
 import sys
@@ -49,41 +50,39 @@ BATCH_TEMPLATES = ("c_loop/batch.c.j2", "c_loop/batch.h.j2")
 STATE = ("theta", "omega", "torque", "cmd", "h", "dh", "ks")
 
 
-def _field_only(conds: Sequence[sp.Basic]) -> sp.Basic:
-    """The conjunction of the conditions that depend on the plant fields alone (the others,
-    on the state, are dropped: the result holds wherever the path can be taken)."""
-    fields = {sp.Symbol(n, real=True) for n in PLANT_FIELDS}
-    keep = [c for c in conds if c.free_symbols <= fields]
-    return sp.And(*keep) if keep else sp.true
+def _fields() -> set[sp.Symbol]:
+    return {sp.Symbol(n, real=True) for n in PLANT_FIELDS}
 
 
-def vector_calls(exprs: Sequence[sp.Expr]) -> dict[sp.Expr, sp.Basic]:
-    """Each elementary-function call of ``exprs`` (in first-seen order) -> the condition on
-    the plant fields under which some ternary path to it is taken (``true``: always)."""
-    calls: dict[sp.Expr, list[sp.Basic]] = {}
-
-    def walk(e: sp.Basic, path: tuple) -> None:
-        if isinstance(e, sp.Piecewise):
-            prev: tuple = ()
-            for expr, cond in e.args:
-                walk(cond, path + prev)
-                walk(expr, path + prev + (cond,))
-                prev += (sp.Not(cond),)
-            return
-        for a in e.args:
-            walk(a, path)
-        if e.func in VECTOR_FUNCS:
-            calls.setdefault(e, []).append(_field_only(path))
-
+def switches(exprs: Sequence[sp.Expr]) -> list[sp.Basic]:
+    """The ternaries' conditions on the plant fields alone (first-seen order): the same for
+    every sample of a run, so a block whose lanes all agree on one can drop the other arm."""
+    out: list[sp.Basic] = []
     for e in exprs:
-        walk(e, ())
-    return {e: sp.Or(*conds) for e, conds in calls.items()}
+        for pw in sp.preorder_traversal(e):
+            if isinstance(pw, sp.Piecewise):
+                for _, cond in pw.args:
+                    if cond not in (sp.true, sp.false) and cond.free_symbols <= _fields() \
+                            and cond not in out:
+                        out.append(cond)
+    return out
+
+
+def vector_calls(exprs: Sequence[sp.Expr]) -> list[sp.Expr]:
+    """The elementary-function calls of ``exprs``, first seen first (inner before outer)."""
+    out: list[sp.Expr] = []
+    for e in exprs:
+        for c in sp.postorder_traversal(e):
+            if getattr(c, "func", None) in VECTOR_FUNCS and c not in out:
+                out.append(c)
+    return out
 
 
 class BatchPrinter(C99CodePrinter):
-    """The right-hand side over lane ``l``: plant fields ``pp->f[l]``, the state and the
-    shared subexpressions ``x[l]``, the time ``t`` (common), the elementary calls as the
-    arrays of their own loops; Max, Min and sign as selects."""
+    """The right-hand side at lane ``l`` over locals: plant field f as ``p_f``, the state,
+    the shared subexpressions and the elementary calls as ``name_`` (loaded from their
+    arrays at the top of the lane loop, so that no load sits in a ternary's arm: those would
+    be masked loads), the time ``t`` (common); Max, Min and sign as selects."""
 
     def __init__(self, calls: Mapping[sp.Expr, str] | None = None):
         super().__init__()
@@ -91,12 +90,12 @@ class BatchPrinter(C99CodePrinter):
 
     def _print_Symbol(self, e):
         if e.name in PLANT_FIELDS:
-            return f"pp->{e.name}[l]"
-        return "t" if e.name == "t" else f"{e.name}[l]"
+            return f"p_{e.name}"
+        return "t" if e.name == "t" else f"{e.name}_"
 
     def _print_Function(self, e):
         if e in self.calls:
-            return f"{self.calls[e]}[l]"
+            return f"{self.calls[e]}_"
         return super()._print_Function(e)
 
     def _fold(self, fn: str, args) -> str:
@@ -119,49 +118,102 @@ for _f in VECTOR_FUNCS:  # the printer finds _print_<name> before _print_Functio
     setattr(BatchPrinter, f"_print_{_f.__name__}", BatchPrinter._print_Function)
 
 
-def batch_rhs_stages() -> dict[str, Any]:
-    """The right-hand side as the batch template writes it: ``stages`` in dependency order,
-    each either ``{"assign": [(lvalue, C)]}`` (one loop over the lanes) or a call ``{"call":
-    name, "func": C name, "arg": C, "need": index or None}`` (a loop of its own, skipped when
-    the block's ``need[index]`` is 0); ``arrays``: the per-lane temporaries; ``needs``: the
-    C condition over ``p->`` of each guarded call."""
-    shared, (domega, dtorque) = plant_rhs()
-    calls = vector_calls([e for _, e in shared] + [domega])
+def _uses(expr: sp.Expr, calls: Mapping[sp.Expr, str]) -> set[str]:
+    """The locals an expression reads (as the printer names them, without the suffix): its
+    symbols, and its elementary calls instead of what is inside them."""
+    out: set[str] = set()
+    todo = [expr]
+    while todo:
+        e = todo.pop()
+        if e in calls:
+            out.add(calls[e])
+        elif isinstance(e, sp.Symbol):
+            out.add(e.name)
+        else:
+            todo.extend(e.args)
+    return out
+
+
+def _loads(names: set[str]) -> list[tuple[str, str]]:
+    """(local, source) for the names a lane loop reads: plant fields from the block, the
+    rest from their arrays (the time t is no array)."""
+    return [(f"p_{n}", f"pp->{n}[l]") if n in PLANT_FIELDS else (f"{n}_", f"{n}[l]")
+            for n in sorted(names - {"t"})]
+
+
+MAX_SWITCHES = 3  # 3**k variants of the right-hand side; more switches: the general one only
+
+
+def rhs_stages(items: Sequence[tuple[str, sp.Expr]]) -> dict[str, Any]:
+    """The lane loops of assignments ``items`` (name, expression) in dependency order, each
+    either ``{"loads": [(local, source)], "defs": [(local, C)], "stores": [(array, local)]}``
+    or a call ``{"call": name, "func": C name, "loads", "arg": C}`` (a loop of its own);
+    ``arrays``: the temporaries a later loop reads; ``calls``: the calls' arrays."""
+    calls = vector_calls([e for _, e in items])
     names = {c: f"f{i}" for i, c in enumerate(calls)}
     pr = BatchPrinter(names)
+    order: list[tuple[str, Any]] = []  # ("def", (name, expr)) or ("call", c)
+    done: set = set()
+    for name, e in items:
+        for c in sp.postorder_traversal(e):
+            if c in names and c not in done:
+                order.append(("call", c))
+                done.add(c)
+        order.append(("def", (name, e)))
+    stages: list[dict[str, Any]] = []
+    for kind, x in order:
+        if kind == "call":
+            stages.append({"call": names[x], "func": VECTOR_FUNCS[x.func],
+                           "loads": _loads(_uses(x.args[0], names)),
+                           "arg": pr.doprint(x.args[0])})
+            continue
+        name, e = x
+        if not stages or "defs" not in stages[-1]:
+            stages.append({"defs": [], "reads": set(), "local": []})
+        st = stages[-1]
+        st["reads"] |= _uses(e, names) - set(st["local"])
+        st["local"].append(name)
+        st["defs"].append((f"{name}_", pr.doprint(e)))
+    for st in stages:
+        if "defs" in st:
+            st["loads"] = _loads(st.pop("reads"))
+    # a lane loop stores what a later loop reads, and the derivatives
+    outputs = {"dth", "dom", "dtq"}
+    for i, st in enumerate(stages):
+        if "defs" in st:
+            later = {src.split("[")[0] for s2 in stages[i + 1:] for _, src in s2["loads"]}
+            st["stores"] = [(f"{n}[l]", f"{n}_") for n in st.pop("local")
+                            if n in later or n in outputs]
+    stored = {a.split("[")[0] for st in stages for a, _ in st.get("stores", ())}
+    return {"stages": stages, "arrays": [n for n, _ in items if n in stored - outputs],
+            "calls": list(names.values())}
+
+
+def batch_rhs() -> dict[str, Any]:
+    """The right-hand side as the batch template writes it: ``switches``, the C conditions
+    over ``p->`` of :func:`switches`; ``variants``, one per way a block's lanes can agree on
+    them (index: a base-3 digit per switch, 0 all true, 1 all false, 2 mixed), each the
+    :func:`rhs_stages` of the expressions with the agreed conditions put in; the all-mixed
+    variant is the whole expression."""
+    shared, (domega, dtorque) = plant_rhs()
+    omega = sp.Symbol("omega", real=True)
+    items = [(sym.name, e) for sym, e in shared] + [("dth", omega), ("dom", domega),
+                                                    ("dtq", dtorque)]
+    conds = switches([e for _, e in items])
+    if len(conds) > MAX_SWITCHES:
+        conds = []
 
     class Guard(C99CodePrinter):
         def _print_Symbol(self, e):
             return f"p->{e.name}"
 
-    needs, stages, done = [], [], set()
-
-    def emit_calls(expr: sp.Expr, known: set) -> None:
-        """The calls in ``expr`` whose arguments are computed, before their first use."""
-        for c in sp.preorder_traversal(expr):
-            if c in names and c not in done:
-                emit_calls(c.args[0], known)
-                need = None
-                if calls[c] != sp.true:
-                    need = len(needs)
-                    needs.append(Guard().doprint(calls[c]))
-                stages.append({"call": names[c], "func": VECTOR_FUNCS[c.func],
-                               "arg": pr.doprint(c.args[0]), "need": need})
-                done.add(c)
-
-    def assign(lhs: str, expr: sp.Expr) -> None:
-        emit_calls(expr, set())
-        if not stages or "assign" not in stages[-1]:
-            stages.append({"assign": []})
-        stages[-1]["assign"].append((lhs, pr.doprint(expr)))
-
-    for sym, e in shared:
-        assign(f"{sym.name}[l]", e)
-    assign("dth[l]", sp.Symbol("omega", real=True))
-    assign("dom[l]", domega)
-    assign("dtq[l]", dtorque)
-    return {"stages": stages, "arrays": [s.name for s, _ in shared] + list(names.values()),
-            "needs": needs}
+    variants = []
+    for digits in itertools.product((0, 1, 2), repeat=len(conds)):
+        put = {c: (sp.true, sp.false)[d] for c, d in zip(conds, digits) if d < 2}
+        index = sum(d * 3 ** k for k, d in enumerate(digits))
+        variants.append({"index": index, **rhs_stages([(n, e.subs(put) if put else e)
+                                                       for n, e in items])})
+    return {"switches": [Guard().doprint(c) for c in conds], "variants": variants}
 
 
 def vector_math() -> tuple[tuple[str, ...], tuple[str, ...], str | None]:
@@ -219,9 +271,10 @@ def batch_build_options(vector: bool = True) -> tuple[tuple[str, ...], tuple[str
 def batch_context(numeric: str, controllers, param_fields, simd: bool) -> dict[str, Any]:
     """Plain data for templates/c_loop/batch.*: the scalar loop's context (the sample-level
     code is the same) and the block's right-hand side (:func:`batch_rhs_stages`)."""
-    rhs = batch_rhs_stages()
+    rhs = batch_rhs()
     # the surface's sin and cos, and the right-hand side's calls
-    funcs = {"sin", "cos"} | {s["func"] for s in rhs["stages"] if "call" in s}
+    funcs = {"sin", "cos"} | {s["func"] for v in rhs["variants"] for s in v["stages"]
+                              if "call" in s}
     return {**loop_context(numeric, controllers, param_fields), **rhs, "width": WIDTH, "rk4": False,
             "simd_funcs": sorted(funcs) if simd else []}
 

@@ -204,6 +204,7 @@ class CLoop:
                              for c in controllers}
         self.mod = self._build(drop, controllers)
         self._values: dict[tuple[str, str], Any] = {}
+        self._by_object: dict[tuple[str, int], tuple[Params, tuple[str, str]]] = {}
 
     def _build(self, drop: Path, controllers) -> Any:
         src, cdef = loop_sources(loop_context(self.numeric, controllers, self.param_fields))
@@ -211,7 +212,11 @@ class CLoop:
 
     def controller_values(self, name: str, params: Params) -> np.ndarray:
         """The parameter struct of controller ``name`` for the nominal parameters ``params``
-        (cached by the hash of the sections it can depend on)."""
+        (cached by the hash of the sections it can depend on, and by the object: a sweep passes
+        the same one again and again)."""
+        seen = self._by_object.get((name, id(params)))
+        if seen is not None and seen[0] is params:
+            return self._values[seen[1]]
         for key in ("controller.discretisation", "trim.enabled"):
             if params[key] != self.params[key]:
                 raise ValueError(f"controller parameters: {key} = {params[key]!r}, the drop "
@@ -225,6 +230,7 @@ class CLoop:
             self._values[key] = np.array(
                 controller_param_values(params, name, self.param_fields[name],
                                         self.params["controller.sample_time_s"]), dtype=float)
+        self._by_object[(name, id(params))] = (params, key)  # the object kept: its id stays its
         return self._values[key]
 
     def plant_params(self, scenario: "str | Scenario", **scale: float

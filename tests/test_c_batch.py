@@ -1,0 +1,108 @@
+"""The batch C loop (firmware_sim/c_batch.py) against the scalar C loop (CLoop.run): built
+with the scalar libm it is the scalar loop bit for bit (the struct-of-arrays arithmetic is the
+same); with the vector math library (libmvec) within 1e-6 N and with the same status bits,
+on random plants, seeds and every study scenario (surface terms, stiffness change, Karnopp
+friction, another sample time, delay and torque quantum)."""
+import numpy as np
+import pytest
+
+from codegen import controllers
+from codegen.params import load_params
+from firmware_sim.c_batch import WIDTH, BatchLoop, batch_rhs_stages
+from firmware_sim.study import tuning
+from firmware_sim.study.runner import loop_for
+from firmware_sim.study.suite import SCENARIOS, build, nominal_params
+
+CONTROLLERS = controllers.names()
+TOL_N = 1e-6
+
+
+@pytest.fixture(scope="module")
+def base():
+    return load_params()
+
+
+def runs_for(base, trim: int, rng) -> list[dict]:
+    """Random plants and seeds on paper-step, then each study scenario of this trim with a
+    random seed (its own true plant, disturbances and controller parameters); more runs than
+    one block holds and not a multiple of it."""
+    out = []
+    for _ in range(WIDTH + 5):
+        out.append({"scenario": "paper-step", "seed": int(rng.integers(0, 10_000)),
+                    "noise_scale": float(rng.uniform(0.5, 2.0)),
+                    "delay_samples": int(rng.integers(0, 4)),
+                    "encoder_scale": float(rng.uniform(0.5, 4.0)),
+                    **{k: float(rng.uniform(0.6, 1.5))
+                       for k in ("inertia", "damping", "stiffness", "friction")}})
+    for sc in SCENARIOS:
+        if sc.trim != trim:
+            continue
+        nominal = nominal_params(sc, base)
+        seed = int(rng.integers(0, 10_000))
+        ctrl = tuning.cell_params(nominal, float(rng.choice([10.0, 40.0])),
+                                  float(rng.uniform(0.5, 3.0)))
+        out.append({"scenario": build(sc, nominal, seed), "seed": seed,
+                    "controller_params": ctrl})
+    return out
+
+
+def compare(base, vector: bool):
+    """Per trim and controller: (largest |F_batch - F_scalar|, largest torque difference,
+    status bits equal)."""
+    rng = np.random.default_rng(2026)
+    out = {}
+    for trim in (0, 1):
+        loop = loop_for(base, trim)
+        batch = BatchLoop(loop, vector=vector)
+        runs = runs_for(base, trim, rng)
+        for c in CONTROLLERS:
+            got = batch.run(c, runs, substeps=10)
+            df = du = 0.0
+            same = True
+            for kw, b in zip(runs, got):
+                s = loop.run(controller=c, substeps=10, **kw)
+                assert len(s["force"]) == len(b["force"])
+                df = max(df, float(np.max(np.abs(s["force"] - b["force"]))))
+                du = max(du, float(np.max(np.abs(s["torque"] - b["torque"]))))
+                same &= bool(np.array_equal(s["status"], b["status"]))
+            out[(trim, c)] = (df, du, same, batch.simd)
+    return out
+
+
+def test_scalar_libm_batch_is_the_scalar_loop_bit_for_bit(base):
+    for key, (df, du, same, simd) in compare(base, vector=False).items():
+        assert not simd
+        assert df == 0.0 and du == 0.0 and same, key
+
+
+def test_vector_batch_within_tolerance_of_the_scalar_loop(base):
+    res = compare(base, vector=True)
+    if not any(simd for *_, simd in res.values()):
+        pytest.skip("no vector math library here (libmvec): the scalar-libm test covers it")
+    for key, (df, du, same, _) in res.items():
+        assert df <= TOL_N and same, (key, df)
+
+
+def test_every_elementary_call_has_its_own_lane_loop_and_guard():
+    """tanh (the smooth friction law) and exp (Stribeck, Karnopp) run only for blocks whose
+    lanes select them; sin (ripple) always; nothing else is a call."""
+    st = batch_rhs_stages()
+    calls = {s["func"]: s for s in st["stages"] if "call" in s}
+    assert set(calls) == {"sin", "tanh", "exp"}
+    assert calls["sin"]["need"] is None
+    assert st["needs"][calls["tanh"]["need"]] == "p->karnopp < 0.5"
+    assert st["needs"][calls["exp"]["need"]] == "p->karnopp >= 0.5"
+    code = " ".join(e for s in st["stages"] if "assign" in s for _, e in s["assign"])
+    for name in ("tanh(", "exp(", "sin(", "fmax(", "fmin("):
+        assert name not in code
+
+
+def test_bad_runs_are_refused(base):
+    loop = loop_for(base, 0)
+    batch = BatchLoop(loop, vector=False)
+    with pytest.raises(ValueError, match="delay_samples"):
+        batch.run("pid", [{"scenario": "paper-step"}, {"scenario": "paper-step",
+                                                        "delay_samples": 65}])
+    with pytest.raises(ValueError, match="encoder_scale"):
+        batch.run("pid", [{"scenario": "paper-step", "encoder_scale": -1.0}])
+    assert batch.run("pid", []) == []
