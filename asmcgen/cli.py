@@ -351,8 +351,7 @@ def _bench(args: argparse.Namespace) -> int:
         host = bench.host_throughput(params)
         doc["host"] = host
         print()
-        for k, v in host.items():
-            print(f"{k:<34}{v:>14.1f}")
+        print(bench.host_text(host))
     if args.json:
         atomic_write(Path(args.json), (json.dumps(doc, indent=2) + "\n").encode())
         print(f"json: {args.json}")

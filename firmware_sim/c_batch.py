@@ -160,6 +160,13 @@ def rhs_stages(items: Sequence[tuple[str, sp.Expr]]) -> dict[str, Any]:
                 order.append(("call", c))
                 done.add(c)
         order.append(("def", (name, e)))
+    # only what the derivatives need (a variant may leave a subexpression unused)
+    live, kept = {"dth", "dom", "dtq"}, []
+    for kind, x in reversed(order):
+        if (kind == "call" and names[x] in live) or (kind == "def" and x[0] in live):
+            live |= _uses(x.args[0] if kind == "call" else x[1], names)
+            kept.append((kind, x))
+    order = kept[::-1]
     stages: list[dict[str, Any]] = []
     for kind, x in order:
         if kind == "call":

@@ -12,7 +12,9 @@ environment of ``codegen.generate`` from the plain context of :func:`loop_contex
 Run-time perturbations for Monte Carlo sweeps (``CLoop.run``; none needs a rebuild): the axis
 scales of ``AxisConstants.scaled``, the load-cell noise scale, whole samples of extra delay on
 the torque command and a scale on the encoder count. The defaults give the loop of
-``firmware_sim.closed_loop`` exactly.
+``firmware_sim.closed_loop`` exactly. ``firmware_sim.c_batch`` steps many runs together (the
+same inputs, :meth:`CLoop.prepare`; the same sample-level C, ``sample.c.j2``; the plant in
+struct-of-arrays form).
 """
 from __future__ import annotations
 
@@ -204,6 +206,7 @@ class CLoop:
                              for c in controllers}
         self.mod = self._build(drop, controllers)
         self._values: dict[tuple[str, str], Any] = {}
+        self._scenarios: dict[str, Scenario] = {}
         self._by_object: dict[tuple[str, int], tuple[Params, tuple[str, str]]] = {}
 
     def _build(self, drop: Path, controllers) -> Any:
@@ -237,7 +240,11 @@ class CLoop:
                      ) -> tuple[dict[str, float], Scenario]:
         """The fields of ``plant_params_t`` for a scenario and the axis scales, and the
         scenario."""
-        sc = build_scenario(scenario, self.params) if isinstance(scenario, str) else scenario
+        if isinstance(scenario, str):  # built once per name (the loop's parameters are fixed)
+            if scenario not in self._scenarios:
+                self._scenarios[scenario] = build_scenario(scenario, self.params)
+            scenario = self._scenarios[scenario]
+        sc = scenario
         ax = sc.plant.scaled(**scale) if scale else sc.plant
         d = sc.disturbances
         tow = d.tow_step_m != 0.0 and d.feed_speed_m_s > 0.0

@@ -8,7 +8,7 @@ import pytest
 
 from codegen import controllers
 from codegen.params import load_params
-from firmware_sim.c_batch import WIDTH, BatchLoop, batch_rhs_stages
+from firmware_sim.c_batch import WIDTH, BatchLoop, batch_rhs
 from firmware_sim.study import tuning
 from firmware_sim.study.runner import loop_for
 from firmware_sim.study.suite import SCENARIOS, build, nominal_params
@@ -83,18 +83,34 @@ def test_vector_batch_within_tolerance_of_the_scalar_loop(base):
         assert df <= TOL_N and same, (key, df)
 
 
-def test_every_elementary_call_has_its_own_lane_loop_and_guard():
-    """tanh (the smooth friction law) and exp (Stribeck, Karnopp) run only for blocks whose
-    lanes select them; sin (ripple) always; nothing else is a call."""
-    st = batch_rhs_stages()
-    calls = {s["func"]: s for s in st["stages"] if "call" in s}
-    assert set(calls) == {"sin", "tanh", "exp"}
-    assert calls["sin"]["need"] is None
-    assert st["needs"][calls["tanh"]["need"]] == "p->karnopp < 0.5"
-    assert st["needs"][calls["exp"]["need"]] == "p->karnopp >= 0.5"
-    code = " ".join(e for s in st["stages"] if "assign" in s for _, e in s["assign"])
-    for name in ("tanh(", "exp(", "sin(", "fmax(", "fmin("):
-        assert name not in code
+def test_variants_drop_the_friction_law_no_lane_uses():
+    """One switch (the friction law); a block of smooth-friction lanes computes tanh and no
+    exp, a Karnopp block exp and no tanh, a mixed block both; sin (ripple) always; the lane
+    loops call nothing else (Max, Min, sign are selects)."""
+    rhs = batch_rhs()
+    assert rhs["switches"] == ["p->karnopp < 0.5"]
+    funcs = {v["index"]: sorted(s["func"] for s in v["stages"] if "call" in s)
+             for v in rhs["variants"]}
+    assert funcs == {0: ["sin", "tanh"], 1: ["exp", "sin"], 2: ["exp", "sin", "tanh"]}
+    for v in rhs["variants"]:
+        code = " ".join(e for s in v["stages"] if "defs" in s for _, e in s["defs"])
+        for name in ("tanh(", "exp(", "sin(", "fmax(", "fmin(", "pp->"):
+            assert name not in code, (v["index"], name)
+
+
+def test_blocks_of_one_friction_law_are_the_scalar_loop(base):
+    """Blocks whose lanes all take one friction law (the variants 0 and 1) and a mixed one,
+    bit for bit with the scalar libm; a last block of one lane."""
+    loop = loop_for(base, 0)
+    batch = BatchLoop(loop, vector=False)
+    karnopp = [sc for sc in SCENARIOS if sc.name == "guide-friction"][0]
+    nominal = nominal_params(karnopp, base)
+    runs = [{"scenario": build(karnopp, nominal, s), "seed": s} for s in range(WIDTH)]
+    runs += [{"scenario": "paper-step", "seed": s} for s in range(WIDTH + 1)]
+    runs.insert(WIDTH + 3, runs[0])  # the second block mixed
+    for kw, b in zip(runs, batch.run("smc", runs)):
+        s = loop.run(controller="smc", **kw)
+        assert np.array_equal(s["force"], b["force"]) and np.array_equal(s["torque"], b["torque"])
 
 
 def test_bad_runs_are_refused(base):
@@ -106,3 +122,14 @@ def test_bad_runs_are_refused(base):
     with pytest.raises(ValueError, match="encoder_scale"):
         batch.run("pid", [{"scenario": "paper-step", "encoder_scale": -1.0}])
     assert batch.run("pid", []) == []
+
+
+def test_without_vector_math_a_clear_note_and_the_scalar_libm(monkeypatch, capsys):
+    import firmware_sim.c_batch as cb
+
+    monkeypatch.setattr(cb, "_links", lambda flags, libs: False)
+    monkeypatch.setattr(cb, "_NOTED", set())
+    flags, libs, simd = cb.batch_build_options()
+    assert not simd and libs == ("m",) and "-mavx2" not in flags
+    err = capsys.readouterr().err
+    assert "libmvec" in err and "scalar libm" in err
