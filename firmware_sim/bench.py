@@ -158,41 +158,53 @@ BATCH_RUNS = 64  # runs per call of the batch loop in the bench (4 blocks of 16)
 
 
 def batch_throughput(loop: CLoop, repeat: int = 3) -> dict[str, float]:
-    """Plant-steps per second per core of the scalar C loop and the batch loop, measured in
-    the same run (alternately, best of ``repeat``), and their ratio. A plant-step is one
-    closed-loop sample, as in ``c_loop_steps_per_s`` (one controller step and the plant's RK4
-    over the sample, 10 sub-steps); per core: CPU time of this process (``process_time``,
-    one thread), so other load on the machine counts less. ASMC-DOB on paper-step, noise
-    seeds 0 to ``BATCH_RUNS`` - 1; each figure includes the Python side of a run (the
-    scenario, the noise)."""
+    """Plant-steps per second per core of the scalar C loop and of the batch loop in its two
+    modes (exact: the scalar libm, bit for bit; vector: libmvec), measured in the same run
+    (alternately, best of ``repeat``), and the ratios. A plant-step is one closed-loop sample,
+    as in ``c_loop_steps_per_s`` (one controller step and the plant's RK4 over the sample, 10
+    sub-steps); per core: CPU time of this process (``process_time``, one thread), so other
+    load on the machine counts less. ASMC-DOB on paper-step, noise seeds 0 to
+    ``BATCH_RUNS`` - 1; each figure includes the Python side of a run (the scenario, the
+    noise)."""
     from firmware_sim.c_batch import batch_for
 
-    batch = batch_for(loop)
+    batches = {"exact": batch_for(loop), "vector": batch_for(loop, vector=True)}
     runs = [{"scenario": "paper-step", "seed": s} for s in range(BATCH_RUNS)]
-    batch.run("asmc_dob", runs)  # build and warm up
-    scalar = batch_rate = 0.0
+    for b in batches.values():
+        b.run("asmc_dob", runs)  # build and warm up
+    rates = dict.fromkeys(("scalar", *batches), 0.0)
+
+    def rate(run) -> float:
+        t0 = time.process_time()
+        steps = run()
+        return steps / (time.process_time() - t0)
+
     for _ in range(repeat):
-        t0 = time.process_time()
-        steps = sum(len(loop.run("paper-step", "asmc_dob", seed=s)["force"]) for s in range(8))
-        scalar = max(scalar, steps / (time.process_time() - t0))
-        t0 = time.process_time()
-        steps = sum(len(r["force"]) for r in batch.run("asmc_dob", runs))
-        batch_rate = max(batch_rate, steps / (time.process_time() - t0))
-    return {"scalar_c_loop_plant_steps_per_s_core": scalar,
-            "batch_loop_plant_steps_per_s_core": batch_rate,
-            "batch_speedup_vs_scalar_c_loop": batch_rate / scalar,
-            "batch_vector_math": float(batch.simd)}
+        rates["scalar"] = max(rates["scalar"], rate(lambda: sum(
+            len(loop.run("paper-step", "asmc_dob", seed=s)["force"]) for s in range(8))))
+        for mode, b in batches.items():
+            rates[mode] = max(rates[mode], rate(
+                lambda: sum(len(r["force"]) for r in b.run("asmc_dob", runs))))
+    return {"scalar_c_loop_plant_steps_per_s_core": rates["scalar"],
+            "batch_exact_plant_steps_per_s_core": rates["exact"],
+            "batch_exact_speedup_vs_scalar": rates["exact"] / rates["scalar"],
+            "batch_vector_plant_steps_per_s_core": rates["vector"],
+            "batch_vector_speedup_vs_scalar": rates["vector"] / rates["scalar"],
+            "batch_vector_math": float(batches["vector"].simd)}
 
 
 def host_text(host: dict[str, float]) -> str:
     """The host figures as ``asmcgen bench`` prints them, with the issue's target row."""
     out = [f"{k:<40}{v:>14.1f}" for k, v in host.items()]
-    if "batch_loop_plant_steps_per_s_core" in host:
+    if "batch_vector_plant_steps_per_s_core" in host:
+        m = {k: v / 1e6 for k, v in host.items()}
         out += ["", "issue target (batch loop, plant-steps/s per core, vs the scalar C loop "
                 "in the same run):",
-                f"  scalar {host['scalar_c_loop_plant_steps_per_s_core'] / 1e6:.2f} M, batch "
-                f"{host['batch_loop_plant_steps_per_s_core'] / 1e6:.2f} M, "
-                f"{host['batch_speedup_vs_scalar_c_loop']:.1f}x"
+                f"  scalar {m['scalar_c_loop_plant_steps_per_s_core']:.2f} M; batch exact "
+                f"(bit for bit) {m['batch_exact_plant_steps_per_s_core']:.2f} M, "
+                f"{host['batch_exact_speedup_vs_scalar']:.1f}x; batch vector "
+                f"{m['batch_vector_plant_steps_per_s_core']:.2f} M, "
+                f"{host['batch_vector_speedup_vs_scalar']:.1f}x"
                 + ("" if host["batch_vector_math"] else " (no vector math library here)")]
     return "\n".join(out)
 

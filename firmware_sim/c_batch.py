@@ -19,11 +19,21 @@ same SymPy expression as the scalar loop's, printed so that it vectorises:
   for a block when any of its lanes has them (a lane without adds an exact zero).
 
 The arithmetic is the scalar loop's, in the same order (same printer ordering, -ffp-contract=off,
-no -ffast-math); only the elementary functions differ (libmvec: within 4 ulp), so the runs agree
-with the scalar loop to far below the 1e-6 N the tests ask. ``-fno-trapping-math`` lets the
-compiler compute both arms of a select (it changes no value). Without libmvec (or off x86-64)
-the same C is built with the scalar libm, with a one-line note on stderr: same results, the
-speed of the scalar loop or a little better.
+no -ffast-math); ``-fno-trapping-math`` lets the compiler compute both arms of a select (it
+changes no value). Two modes (``batch_for(loop, vector)``):
+
+- exact (the default, what robustness and the study run): the elementary functions are the
+  scalar libm's, called per lane: the scalar loop's results bit for bit (tests/test_c_batch.py),
+  about 1.7x its speed (libm is most of the time left);
+- vector: libmvec's AVX2 variants, about 5x the scalar loop. They differ from libm's in the
+  last bits of about half of all calls, and the closed loop does not always forget that: with
+  the load-cell trim, ASMC-DOB now and then amplifies a last-bit difference about tenfold per
+  100 samples (seed 49 of paper-step: 6e-14 N at sample 581, 3.3e-6 N at 1.5 s), so no
+  function that is not libm's bit for bit keeps every run within 1e-6 N. Most runs agree to
+  1e-9 N or better.
+
+Without libmvec (or off x86-64) the vector mode is built with the scalar libm, with a one-line
+note on stderr.
 """
 from __future__ import annotations
 
@@ -342,10 +352,11 @@ class BatchLoop:
         return [r.result(force[j], torque[j], status[j]) for j, r in enumerate(runs)]
 
 
-def batch_for(loop: CLoop) -> BatchLoop:
-    """The batch loop of ``loop`` (built once per loop)."""
-    b = getattr(loop, "_batch", None)
-    if b is None:
-        b = loop._batch = BatchLoop(loop)
-    return b
-
+def batch_for(loop: CLoop, vector: bool = False) -> BatchLoop:
+    """The batch loop of ``loop`` (built once per loop and mode): by default with the scalar
+    libm, the scalar loop's results bit for bit; ``vector`` True with the vector math library
+    (faster, within an ulp-level difference per call; see the module's note)."""
+    cache = loop.__dict__.setdefault("_batch", {})
+    if vector not in cache:
+        cache[vector] = BatchLoop(loop, vector)
+    return cache[vector]

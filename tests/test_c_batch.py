@@ -76,11 +76,39 @@ def test_scalar_libm_batch_is_the_scalar_loop_bit_for_bit(base):
 
 
 def test_vector_batch_within_tolerance_of_the_scalar_loop(base):
+    """The vector mode (libmvec) on these runs: within 1e-6 N, the same status bits. Not a
+    bound for every run (c_batch's note: a last-bit difference can grow in the closed loop
+    with the trim); what robustness and the study run is the exact mode above."""
     res = compare(base, vector=True)
     if not any(simd for *_, simd in res.values()):
         pytest.skip("no vector math library here (libmvec): the scalar-libm test covers it")
     for key, (df, du, same, _) in res.items():
         assert df <= TOL_N and same, (key, df)
+
+
+def test_robustness_and_the_study_run_the_exact_batch_loop(base, monkeypatch):
+    """Both sweeps take their batch loop from batch_for without vector math: their JSON is
+    the scalar loop's bit for bit."""
+    import firmware_sim.c_batch as cb
+    from firmware_sim import robustness as rb
+    from firmware_sim.robustness import run as rb_run
+    from firmware_sim.study import runner
+
+    modes = []
+    real = cb.batch_for
+
+    def spy(loop, vector=False):
+        modes.append(vector)
+        return real(loop, vector)
+
+    monkeypatch.setattr(rb_run, "batch_for", spy)
+    monkeypatch.setattr(runner, "batch_for", spy)
+    rb.run_robustness(base, 0, plants=[{}], controllers=["pid"], progress=False,
+                      loop=loop_for(base, 1))
+    sc = SCENARIOS[0]
+    job = runner.Job(0, base, (sc,), 20.0, "pid", "pid", False, (0,))
+    runner.run_job(job)
+    assert modes and not any(modes)
 
 
 def test_variants_drop_the_friction_law_no_lane_uses():
