@@ -37,6 +37,7 @@ note on stderr.
 """
 from __future__ import annotations
 
+import functools
 import itertools
 import platform
 import subprocess
@@ -233,14 +234,20 @@ def batch_rhs() -> dict[str, Any]:
     return {"switches": [Guard().doprint(c) for c in conds], "variants": variants}
 
 
+def isa_flags() -> tuple[str, ...]:
+    """``-mavx2`` on an x86-64 CPU that has it (4 doubles per vector; no FMA, so no value
+    changes), else nothing."""
+    x86 = platform.machine() in ("x86_64", "AMD64")
+    return ("-mavx2",) if x86 and _cpu_has("avx2") else ()
+
+
 def vector_math() -> tuple[tuple[str, ...], tuple[str, ...], str | None]:
-    """(extra compiler flags, libraries, note): libmvec's vector functions on x86-64 with
-    AVX2 when the CPU has it; else the scalar libm and a note saying so."""
+    """(extra compiler flags, libraries, note): libmvec's vector functions on x86-64;
+    elsewhere the scalar libm and a note saying so."""
     if platform.machine() not in ("x86_64", "AMD64"):
         return (), ("m",), (f"batch loop: no vector math library for {platform.machine()} "
                             "(libmvec is x86-64): scalar libm, slower")
-    isa = ("-mavx2",) if _cpu_has("avx2") else ()
-    return ("-fopenmp-simd", *isa), ("mvec", "m"), None
+    return ("-fopenmp-simd", *isa_flags()), ("mvec", "m"), None
 
 
 def _cpu_has(flag: str) -> bool:
@@ -251,7 +258,8 @@ def _cpu_has(flag: str) -> bool:
         return False
 
 
-def _links(flags: Sequence[str], libs: Sequence[str]) -> bool:
+@functools.lru_cache(maxsize=None)
+def _links(flags: tuple[str, ...], libs: tuple[str, ...]) -> bool:
     """Whether a vector tanh call compiles and links with these flags and libraries."""
     src = ("#include <math.h>\n__attribute__((simd(\"notinbranch\"))) double tanh(double);\n"
            "double a[16], b[16];\nint main(void) {\n#pragma omp simd\n"
@@ -271,8 +279,9 @@ def batch_build_options(vector: bool = True) -> tuple[tuple[str, ...], tuple[str
     """(flags, libraries, simd): the vector math library if it links here (and ``vector``),
     else the scalar libm with a one-line note on stderr (once per process) when it was
     asked for."""
+    exact = (*HOST_CFLAGS, "-fno-trapping-math", "-fopenmp-simd", *isa_flags())
     if not vector:
-        return (*HOST_CFLAGS, "-fno-trapping-math", "-fopenmp-simd"), ("m",), False
+        return exact, ("m",), False
     flags, libs, note = vector_math()
     simd = note is None and _links(flags, libs)
     if note is None and not simd:
@@ -281,7 +290,7 @@ def batch_build_options(vector: bool = True) -> tuple[tuple[str, ...], tuple[str
         _NOTED.add(note)
         print(note, file=sys.stderr)
     if not simd:
-        flags, libs = ("-fopenmp-simd",), ("m",)
+        return exact, ("m",), False
     return (*HOST_CFLAGS, "-fno-trapping-math", *flags), libs, simd
 
 
