@@ -3,12 +3,11 @@
     python benchmarks/bench_batch.py [--runs N] [--repeat N] [--controller NAME]
 
 One line per configuration, measured in the same process: the scalar loop (``CLoop.run``),
-the batch loop (``firmware_sim.c_batch``, exact and vector mode) with the Python side of each
-run included, and the C call alone with 1, 5, 10 and 20 RK4 sub-steps per sample (the slope is the plant's cost per
+the batch loop (``firmware_sim.c_batch``) with the Python side of each run included, and the C call alone with 1, 5, 10 and 20 RK4 sub-steps per sample (the slope is the plant's cost per
 sub-step, the rest the cost per sample: sensors, the controller's step, the delay line). A
 plant-step is one closed-loop sample, as in ``asmcgen bench``. Then, for the record, the
-largest force difference batch vs scalar over these runs and how many runs exceed 1e-9 and
-1e-6 N.
+largest force difference batch vs scalar over these runs (0: the batch loop is the scalar
+loop bit for bit) and how many runs differ at all.
 """
 from __future__ import annotations
 
@@ -48,24 +47,18 @@ def main() -> None:
     print(f"{c}, paper-step, {args.runs} runs of {n} samples, blocks of {WIDTH}")
     print(f"  scalar C loop            {scalar / 1e6:7.3f} M plant-steps/s per core")
     prepared = [loop.prepare(controller=c, **r) for r in runs]
-    for vector in (False, True):
-        batch = batch_for(loop, vector)
-        got = batch.run(c, runs)
-        whole = best_rate(lambda: sum(len(r["force"]) for r in batch.run(c, runs)), args.repeat)
-        mode = ("vector (libmvec)" if batch.simd else "vector (none here: scalar libm)") \
-            if vector else "exact (scalar libm)"
-        print(f"  batch loop, {mode}: {whole / 1e6:7.3f} M  ({whole / scalar:.1f}x)")
-        for k in (1, 5, 10, 20):
-            rate = best_rate(lambda: (batch._call(c, prepared, k), args.runs * n)[1],
-                             args.repeat)
-            print(f"    C only, {k:2d} sub-steps {rate / 1e6:7.3f} M  "
-                  f"({1e9 / rate:6.1f} ns per plant-step)")
-        diffs = np.array([float(np.max(np.abs(s["force"] - g["force"])))
-                          for s, g in zip(scalar_runs, got)])
-        print(f"    max |F_batch - F_scalar| {diffs.max():.2e} N (run {int(diffs.argmax())}); "
-              f"runs above 1e-9 N: {int(np.sum(diffs > 1e-9))}, above 1e-6 N: "
-              f"{int(np.sum(diffs > 1e-6))}")
-
+    batch = batch_for(loop)
+    got = batch.run(c, runs)
+    whole = best_rate(lambda: sum(len(r["force"]) for r in batch.run(c, runs)), args.repeat)
+    print(f"  batch loop               {whole / 1e6:7.3f} M  ({whole / scalar:.1f}x)")
+    for k in (1, 5, 10, 20):
+        rate = best_rate(lambda: (batch._call(c, prepared, k), args.runs * n)[1], args.repeat)
+        print(f"    C only, {k:2d} sub-steps {rate / 1e6:7.3f} M  "
+              f"({1e9 / rate:6.1f} ns per plant-step)")
+    diffs = np.array([float(np.max(np.abs(s["force"] - g["force"])))
+                      for s, g in zip(scalar_runs, got)])
+    print(f"    max |F_batch - F_scalar| {diffs.max():.2e} N; runs that differ: "
+          f"{int(np.sum(diffs > 0))} of {len(diffs)}")
 
 if __name__ == "__main__":
     main()

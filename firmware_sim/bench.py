@@ -158,21 +158,19 @@ BATCH_RUNS = 64  # runs per call of the batch loop in the bench (4 blocks of 16)
 
 
 def batch_throughput(loop: CLoop, repeat: int = 3) -> dict[str, float]:
-    """Plant-steps per second per core of the scalar C loop and of the batch loop in its two
-    modes (exact: the scalar libm, bit for bit; vector: libmvec), measured in the same run
-    (alternately, best of ``repeat``), and the ratios. A plant-step is one closed-loop sample,
-    as in ``c_loop_steps_per_s`` (one controller step and the plant's RK4 over the sample, 10
-    sub-steps); per core: CPU time of this process (``process_time``, one thread), so other
-    load on the machine counts less. ASMC-DOB on paper-step, noise seeds 0 to
-    ``BATCH_RUNS`` - 1; each figure includes the Python side of a run (the scenario, the
-    noise)."""
+    """Plant-steps per second per core of the scalar C loop and of the batch loop (its results
+    bit for bit), measured in the same run (alternately, best of ``repeat``), and the ratio.
+    A plant-step is one closed-loop sample, as in ``c_loop_steps_per_s`` (one controller step
+    and the plant's RK4 over the sample, 10 sub-steps); per core: CPU time of this process
+    (``process_time``, one thread), so other load on the machine counts less. ASMC-DOB on
+    paper-step, noise seeds 0 to ``BATCH_RUNS`` - 1; each figure includes the Python side of
+    a run (the scenario, the noise)."""
     from firmware_sim.c_batch import batch_for
 
-    batches = {"exact": batch_for(loop), "vector": batch_for(loop, vector=True)}
+    batch = batch_for(loop)
     runs = [{"scenario": "paper-step", "seed": s} for s in range(BATCH_RUNS)]
-    for b in batches.values():
-        b.run("asmc_dob", runs)  # build and warm up
-    rates = dict.fromkeys(("scalar", *batches), 0.0)
+    batch.run("asmc_dob", runs)  # build and warm up
+    rates = {"scalar": 0.0, "batch": 0.0}
 
     def rate(run) -> float:
         t0 = time.process_time()
@@ -182,30 +180,29 @@ def batch_throughput(loop: CLoop, repeat: int = 3) -> dict[str, float]:
     for _ in range(repeat):
         rates["scalar"] = max(rates["scalar"], rate(lambda: sum(
             len(loop.run("paper-step", "asmc_dob", seed=s)["force"]) for s in range(8))))
-        for mode, b in batches.items():
-            rates[mode] = max(rates[mode], rate(
-                lambda: sum(len(r["force"]) for r in b.run("asmc_dob", runs))))
+        rates["batch"] = max(rates["batch"], rate(
+            lambda: sum(len(r["force"]) for r in batch.run("asmc_dob", runs))))
     return {"scalar_c_loop_plant_steps_per_s_core": rates["scalar"],
-            "batch_exact_plant_steps_per_s_core": rates["exact"],
-            "batch_exact_speedup_vs_scalar": rates["exact"] / rates["scalar"],
-            "batch_vector_plant_steps_per_s_core": rates["vector"],
-            "batch_vector_speedup_vs_scalar": rates["vector"] / rates["scalar"],
-            "batch_vector_math": float(batches["vector"].simd)}
+            "batch_plant_steps_per_s_core": rates["batch"],
+            "batch_speedup_vs_scalar": rates["batch"] / rates["scalar"]}
+
+
+BATCH_TARGET = (5e6, 8.0)  # issue 13: plant-steps/s per core, and the ratio to the scalar loop
 
 
 def host_text(host: dict[str, float]) -> str:
     """The host figures as ``asmcgen bench`` prints them, with the issue's target row."""
     out = [f"{k:<40}{v:>14.1f}" for k, v in host.items()]
-    if "batch_vector_plant_steps_per_s_core" in host:
-        m = {k: v / 1e6 for k, v in host.items()}
+    if "batch_plant_steps_per_s_core" in host:
+        scalar, batch = (host[k] / 1e6 for k in ("scalar_c_loop_plant_steps_per_s_core",
+                                                 "batch_plant_steps_per_s_core"))
+        ratio = host["batch_speedup_vs_scalar"]
+        met = batch * 1e6 >= BATCH_TARGET[0] and ratio >= BATCH_TARGET[1]
         out += ["", "issue target (batch loop, plant-steps/s per core, vs the scalar C loop "
                 "in the same run):",
-                f"  scalar {m['scalar_c_loop_plant_steps_per_s_core']:.2f} M; batch exact "
-                f"(bit for bit) {m['batch_exact_plant_steps_per_s_core']:.2f} M, "
-                f"{host['batch_exact_speedup_vs_scalar']:.1f}x; batch vector "
-                f"{m['batch_vector_plant_steps_per_s_core']:.2f} M, "
-                f"{host['batch_vector_speedup_vs_scalar']:.1f}x"
-                + ("" if host["batch_vector_math"] else " (no vector math library here)")]
+                f"  scalar {scalar:.2f} M; batch (bit for bit) {batch:.2f} M, {ratio:.1f}x; "
+                f"target >= {BATCH_TARGET[0] / 1e6:.0f} M and >= {BATCH_TARGET[1]:.0f}x: "
+                + ("met" if met else "not met")]
     return "\n".join(out)
 
 

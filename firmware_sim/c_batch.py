@@ -10,40 +10,28 @@ the whole block, each statement a loop over the lanes. The plant's right-hand si
 same SymPy expression as the scalar loop's, printed so that it vectorises:
 
 - each call of an elementary function (``tanh``, ``exp``, ``sin`` ...) is taken out of its
-  ternary and computed for all lanes in a loop of its own (the vector math library, glibc's
-  libmvec, when there is one); the call is skipped for a block when no lane's plant fields
-  select the branch it is in (the friction law's switch), so a block pays only for the laws
-  its lanes use;
+  ternary and computed for all lanes in a loop of its own; the call is skipped for a block
+  when no lane's plant fields select the branch it is in (the friction law's switch), so a
+  block pays only for the laws its lanes use;
 - ``Max``, ``Min`` and ``sign`` as selects with ``fmax``/``fmin``'s NaN rule, without calls;
 - the surface terms (eccentricity, tow steps, waviness) and the stiffness change are computed
   for a block when any of its lanes has them (a lane without adds an exact zero).
 
-The arithmetic is the scalar loop's, in the same order (same printer ordering, -ffp-contract=off,
-no -ffast-math); ``-fno-trapping-math`` lets the compiler compute both arms of a select (it
-changes no value). Two modes (``batch_for(loop, vector)``):
-
-- exact (the default, what robustness and the study run): the elementary functions are the
-  scalar libm's, called per lane: the scalar loop's results bit for bit (tests/test_c_batch.py),
-  about 1.7x its speed (libm is most of the time left);
-- vector: libmvec's AVX2 variants, about 5x the scalar loop. They differ from libm's in the
-  last bits of about half of all calls, and the closed loop does not always forget that: with
-  the load-cell trim, ASMC-DOB now and then amplifies a last-bit difference about tenfold per
-  100 samples (seed 49 of paper-step: 6e-14 N at sample 581, 3.3e-6 N at 1.5 s), so no
-  function that is not libm's bit for bit keeps every run within 1e-6 N. Most runs agree to
-  1e-9 N or better.
-
-Without libmvec (or off x86-64) the vector mode is built with the scalar libm, with a one-line
-note on stderr.
+The elementary functions are not libm's but ours, ``templates/c_loop/elem.c.j2``
+(``asmcgen_tanh``, ``asmcgen_sin`` ...: fdlibm's range reductions, polynomials, selects
+instead of branches, no calls; tests/test_c_elem.py states their errors), which the scalar
+loop calls too: a vector lane
+computes what the scalar function computes. With the arithmetic of the scalar loop in the same
+order (same printer ordering, -ffp-contract=off, no -ffast-math) the batch loop is the scalar
+loop bit for bit, by construction and by test (tests/test_c_batch.py). ``-fno-trapping-math``
+lets the compiler compute both arms of a select (it changes no value); both loops are built
+for the host's vector ISA (``c_loop.host_isa_flags``: AVX2 and FMA where the CPU has them,
+FMA used only where elem.c.j2 writes it). Elsewhere the same C vectorises for the target's
+own vectors (or not at all), the two loops again alike.
 """
 from __future__ import annotations
 
-import functools
 import itertools
-import platform
-import subprocess
-import sys
-import tempfile
-from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -51,13 +39,15 @@ import sympy as sp
 from sympy.printing.c import C99CodePrinter
 
 from firmware_sim.c_loop import (MAX_DELAY_SAMPLES, PLANT_FIELDS, CLoop, Prepared, build_module,
-                                 loop_context, plant_rhs)
-from firmware_sim.cbuild import HOST_CFLAGS
+                                 loop_cflags, loop_context, plant_rhs)
 
 WIDTH = 16  # lanes per block
-# elementary functions of the right-hand side with a vector variant in glibc's libmvec (x86-64)
-VECTOR_FUNCS = {sp.sin: "sin", sp.cos: "cos", sp.exp: "exp", sp.tanh: "tanh", sp.log: "log"}
+# the elementary functions of the right-hand side, each asmcgen_<name> of elem.c.j2 (the
+# names of c_loop.ELEMENTARY); sin and cos have a vectorised core and libm's beyond its range
+VECTOR_FUNCS = {sp.sin: "sin", sp.cos: "cos", sp.exp: "exp", sp.tanh: "tanh"}
+FIXUP_FUNCS = ("sin", "cos")
 BATCH_TEMPLATES = ("c_loop/batch.c.j2", "c_loop/batch.h.j2")
+ELEM_CHECK_TEMPLATES = ("c_loop/elem_check.c.j2", "c_loop/elem_check.h.j2")
 STATE = ("theta", "omega", "torque", "cmd", "h", "dh", "ks")
 
 
@@ -181,13 +171,14 @@ def rhs_stages(items: Sequence[tuple[str, sp.Expr]]) -> dict[str, Any]:
     stages: list[dict[str, Any]] = []
     for kind, x in order:
         if kind == "call":
-            stages.append({"call": names[x], "func": VECTOR_FUNCS[x.func],
+            func = VECTOR_FUNCS[x.func]
+            stages.append({"call": names[x], "func": func, "fixup": func in FIXUP_FUNCS,
                            "loads": _loads(_uses(x.args[0], names)),
                            "arg": pr.doprint(x.args[0])})
             continue
         name, e = x
         if not stages or "defs" not in stages[-1]:
-            stages.append({"defs": [], "reads": set(), "local": []})
+            stages.append({"defs": [], "reads": set(), "local": [], "fixup": False})
         st = stages[-1]
         st["reads"] |= _uses(e, names) - set(st["local"])
         st["local"].append(name)
@@ -234,94 +225,46 @@ def batch_rhs() -> dict[str, Any]:
     return {"switches": [Guard().doprint(c) for c in conds], "variants": variants}
 
 
-def isa_flags() -> tuple[str, ...]:
-    """``-mavx2`` on an x86-64 CPU that has it (4 doubles per vector; no FMA, so no value
-    changes), else nothing."""
-    x86 = platform.machine() in ("x86_64", "AMD64")
-    return ("-mavx2",) if x86 and _cpu_has("avx2") else ()
+def batch_cflags() -> tuple[str, ...]:
+    """The batch loop's compiler flags: the scalar loop's, and what lets the lane loops
+    vectorise without changing a value (``-O3``: about 7 % faster than ``-O2`` here)."""
+    return (*loop_cflags(), "-fno-trapping-math", "-fopenmp-simd", "-O3")
 
 
-def vector_math() -> tuple[tuple[str, ...], tuple[str, ...], str | None]:
-    """(extra compiler flags, libraries, note): libmvec's vector functions on x86-64;
-    elsewhere the scalar libm and a note saying so."""
-    if platform.machine() not in ("x86_64", "AMD64"):
-        return (), ("m",), (f"batch loop: no vector math library for {platform.machine()} "
-                            "(libmvec is x86-64): scalar libm, slower")
-    return ("-fopenmp-simd", *isa_flags()), ("mvec", "m"), None
-
-
-def _cpu_has(flag: str) -> bool:
-    try:
-        return any(flag in line.split() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                   if line.startswith("flags"))
-    except OSError:
-        return False
-
-
-@functools.lru_cache(maxsize=None)
-def _links(flags: tuple[str, ...], libs: tuple[str, ...]) -> bool:
-    """Whether a vector tanh call compiles and links with these flags and libraries."""
-    src = ("#include <math.h>\n__attribute__((simd(\"notinbranch\"))) double tanh(double);\n"
-           "double a[16], b[16];\nint main(void) {\n#pragma omp simd\n"
-           "for (int i = 0; i < 16; ++i) b[i] = tanh(a[i]);\nreturn (int)b[3]; }\n")
-    with tempfile.TemporaryDirectory() as d:
-        c = Path(d) / "t.c"
-        c.write_text(src)
-        r = subprocess.run(["cc", "-O2", *flags, str(c), "-o", str(Path(d) / "t"),
-                            *[f"-l{x}" for x in libs]], capture_output=True)
-        return r.returncode == 0
-
-
-_NOTED: set[str] = set()
-
-
-def batch_build_options(vector: bool = True) -> tuple[tuple[str, ...], tuple[str, ...], bool]:
-    """(flags, libraries, simd): the vector math library if it links here (and ``vector``),
-    else the scalar libm with a one-line note on stderr (once per process) when it was
-    asked for."""
-    exact = (*HOST_CFLAGS, "-fno-trapping-math", "-fopenmp-simd", *isa_flags())
-    if not vector:
-        return exact, ("m",), False
-    flags, libs, note = vector_math()
-    simd = note is None and _links(flags, libs)
-    if note is None and not simd:
-        note = "batch loop: libmvec (glibc >= 2.35, x86-64) not found: scalar libm, slower"
-    if note and note not in _NOTED:
-        _NOTED.add(note)
-        print(note, file=sys.stderr)
-    if not simd:
-        return exact, ("m",), False
-    return (*HOST_CFLAGS, "-fno-trapping-math", *flags), libs, simd
-
-
-def batch_context(numeric: str, controllers, param_fields, simd: bool) -> dict[str, Any]:
+def batch_context(numeric: str, controllers, param_fields) -> dict[str, Any]:
     """Plain data for templates/c_loop/batch.*: the scalar loop's context (the sample-level
-    code is the same) and the block's right-hand side (:func:`batch_rhs_stages`)."""
-    rhs = batch_rhs()
-    # the surface's sin and cos, and the right-hand side's calls
-    funcs = {"sin", "cos"} | {s["func"] for v in rhs["variants"] for s in v["stages"]
-                              if "call" in s}
-    return {**loop_context(numeric, controllers, param_fields), **rhs, "width": WIDTH, "rk4": False,
-            "simd_funcs": sorted(funcs) if simd else []}
+    code is the same) and the block's right-hand side (:func:`batch_rhs`)."""
+    return {**loop_context(numeric, controllers, param_fields), **batch_rhs(), "width": WIDTH,
+            "rk4": False}
+
+
+def elementary_check(vector: bool) -> Any:
+    """The cffi module of elem.c.j2's functions for their tests: ``check_<f>(x)`` as the
+    scalar loop calls them, ``check_<f>_v(n, x, y)`` as the batch loop's lane loops do, built
+    with the batch loop's flags (``vector``) or the scalar loop's."""
+    from firmware_sim.c_loop import loop_sources_of
+
+    funcs = sorted(VECTOR_FUNCS.values())
+    src, cdef = loop_sources_of(ELEM_CHECK_TEMPLATES, {"funcs": funcs, "fixup": FIXUP_FUNCS})
+    return build_module("elem_check", src, cdef, None, (),
+                        batch_cflags() if vector else loop_cflags())
 
 
 class BatchLoop:
-    """The batch loop of a :class:`CLoop` (same drop, same parameters). ``vector`` False
-    builds it with the scalar libm: the scalar loop's results bit for bit (what the tests
-    use to show the struct-of-arrays arithmetic is the scalar loop's)."""
+    """The batch loop of a :class:`CLoop` (same drop, same parameters): the scalar loop's
+    results bit for bit."""
 
-    def __init__(self, loop: CLoop, vector: bool = True):
+    def __init__(self, loop: CLoop):
         self.loop = loop
         controllers = list(loop.param_fields)
-        flags, libs, self.simd = batch_build_options(vector)
-        self.cflags = flags
+        self.cflags = batch_cflags()
         from firmware_sim.c_loop import loop_sources_of
         from firmware_sim.cbuild import cached_drop
 
-        ctx = batch_context(loop.numeric, controllers, loop.param_fields, self.simd)
+        ctx = batch_context(loop.numeric, controllers, loop.param_fields)
         src, cdef = loop_sources_of(BATCH_TEMPLATES, ctx)
         drop = cached_drop(loop.params, loop.numeric, controllers)
-        self.mod = build_module("batch", src, cdef, drop, controllers, flags, libs)
+        self.mod = build_module("batch", src, cdef, drop, controllers, self.cflags)
 
     def run(self, controller: str, runs: Sequence[Mapping[str, Any]],
             substeps: int | None = None) -> list[dict[str, np.ndarray]]:
@@ -361,11 +304,9 @@ class BatchLoop:
         return [r.result(force[j], torque[j], status[j]) for j, r in enumerate(runs)]
 
 
-def batch_for(loop: CLoop, vector: bool = False) -> BatchLoop:
-    """The batch loop of ``loop`` (built once per loop and mode): by default with the scalar
-    libm, the scalar loop's results bit for bit; ``vector`` True with the vector math library
-    (faster, within an ulp-level difference per call; see the module's note)."""
+def batch_for(loop: CLoop) -> BatchLoop:
+    """The batch loop of ``loop`` (built once per loop)."""
     cache = loop.__dict__.setdefault("_batch", {})
-    if vector not in cache:
-        cache[vector] = BatchLoop(loop, vector)
-    return cache[vector]
+    if "batch" not in cache:
+        cache["batch"] = BatchLoop(loop)
+    return cache["batch"]

@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import math
+import platform
 import sys
 import json
 from dataclasses import dataclass
@@ -83,6 +84,12 @@ def plant_rhs() -> tuple[list[tuple[sp.Symbol, sp.Expr]], list[sp.Expr]]:
                   order="canonical")
 
 
+# the elementary functions of the loops' C: ours (templates/c_loop/elem.c.j2), the same in the
+# scalar and the batch loop, which vectorise; libm's are not what a vector lane computes
+ELEMENTARY = {"sin": "asmcgen_sin", "cos": "asmcgen_cos", "tanh": "asmcgen_tanh",
+              "exp": "asmcgen_exp"}
+
+
 def plant_rhs_c() -> tuple[list[tuple[str, str]], str, str]:
     """C of omega' and T_m' from the SymPy model, over pp->... and the locals h, dh (surface
     height and rate) and ks (contact stiffness scale) of the time point: (shared
@@ -93,8 +100,29 @@ def plant_rhs_c() -> tuple[list[tuple[str, str]], str, str]:
         def _print_Symbol(self, e):
             return f"pp->{e.name}" if e.name in PLANT_FIELDS else e.name
 
-    pr = P()
+    pr = P({"user_functions": ELEMENTARY})
     return [(n.name, pr.doprint(e)) for n, e in shared], pr.doprint(domega), pr.doprint(dtorque)
+
+
+def _cpu_has(flag: str) -> bool:
+    try:
+        return any(flag in line.split() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                   if line.startswith("flags"))
+    except OSError:
+        return False
+
+
+def host_isa_flags() -> tuple[str, ...]:
+    """``-mavx2 -mfma`` on an x86-64 CPU that has both, else nothing: the scalar and the batch
+    loop are built with the same (4 doubles per vector; FMA only where elem.c.j2 writes it,
+    ``-ffp-contract=off`` stays, so the flags change no other value)."""
+    x86 = platform.machine() in ("x86_64", "AMD64")
+    return ("-mavx2", "-mfma") if x86 and _cpu_has("avx2") and _cpu_has("fma") else ()
+
+
+def loop_cflags() -> tuple[str, ...]:
+    """The scalar C loop's compiler flags: the host build's and the host's vector ISA."""
+    return (*HOST_CFLAGS, *host_isa_flags())
 
 
 MAX_DELAY_SAMPLES = 64
@@ -156,11 +184,11 @@ def controller_param_values(params: Params, name: str, fields: Sequence[str],
     return [float(values[f]) for f in fields]
 
 
-def build_module(stem: str, src: str, cdef: str, drop: Path, controllers: Sequence[str],
+def build_module(stem: str, src: str, cdef: str, drop: Path | None, controllers: Sequence[str],
                  cflags: Sequence[str], libraries: Sequence[str] = ("m",)) -> Any:
     """The cffi module of a C loop (``stem``.c = ``src``, ``stem``.h = ``cdef``) with the drop's
-    controllers, compiled with ``cflags`` and linked with ``libraries``; cached by a hash of
-    all of them (build cache), loaded once per process."""
+    controllers (``drop`` None: no drop), compiled with ``cflags`` and linked with
+    ``libraries``; cached by a hash of all of them (build cache), loaded once per process."""
     import cffi
 
     key = "\0".join([src, str(drop), *cflags, *libraries])
@@ -177,7 +205,7 @@ def build_module(stem: str, src: str, cdef: str, drop: Path, controllers: Sequen
         (outdir / f"{stem}.c").write_text(src)
         ffi.set_source(modname, f'#include "{stem}.h"\n', sources=[str(outdir / f"{stem}.c")]
                        + [str(drop / f"{c}.c") for c in controllers],
-                       include_dirs=[str(drop), str(outdir)],
+                       include_dirs=[*([str(drop)] if drop else []), str(outdir)],
                        extra_compile_args=list(cflags), libraries=list(libraries))
         so = [Path(ffi.compile(tmpdir=str(outdir)))]
     spec = importlib.util.spec_from_file_location(modname, so[0])
@@ -211,7 +239,7 @@ class CLoop:
 
     def _build(self, drop: Path, controllers) -> Any:
         src, cdef = loop_sources(loop_context(self.numeric, controllers, self.param_fields))
-        return build_module("loop", src, cdef, drop, controllers, HOST_CFLAGS)
+        return build_module("loop", src, cdef, drop, controllers, loop_cflags())
 
     def controller_values(self, name: str, params: Params) -> np.ndarray:
         """The parameter struct of controller ``name`` for the nominal parameters ``params``

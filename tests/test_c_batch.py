@@ -1,8 +1,8 @@
-"""The batch C loop (firmware_sim/c_batch.py) against the scalar C loop (CLoop.run): built
-with the scalar libm it is the scalar loop bit for bit (the struct-of-arrays arithmetic is the
-same); with the vector math library (libmvec) within 1e-6 N and with the same status bits,
-on random plants, seeds and every study scenario (surface terms, stiffness change, Karnopp
-friction, another sample time, delay and torque quantum)."""
+"""The batch C loop (firmware_sim/c_batch.py) against the scalar C loop (CLoop.run): its
+vectorised lanes are the scalar loop bit for bit (the same arithmetic, the same elementary
+functions, templates/c_loop/elem.c.j2), forces, torques and status bits, on random plants,
+seeds and every study scenario (surface terms, stiffness change, Karnopp friction, another
+sample time, delay and torque quantum)."""
 import numpy as np
 import pytest
 
@@ -14,7 +14,6 @@ from firmware_sim.study.runner import loop_for
 from firmware_sim.study.suite import SCENARIOS, build, nominal_params
 
 CONTROLLERS = controllers.names()
-TOL_N = 1e-6
 
 
 @pytest.fixture(scope="module")
@@ -46,14 +45,14 @@ def runs_for(base, trim: int, rng) -> list[dict]:
     return out
 
 
-def compare(base, vector: bool):
+def compare(base):
     """Per trim and controller: (largest |F_batch - F_scalar|, largest torque difference,
     status bits equal)."""
     rng = np.random.default_rng(2026)
     out = {}
     for trim in (0, 1):
         loop = loop_for(base, trim)
-        batch = BatchLoop(loop, vector=vector)
+        batch = BatchLoop(loop)
         runs = runs_for(base, trim, rng)
         for c in CONTROLLERS:
             got = batch.run(c, runs, substeps=10)
@@ -65,41 +64,65 @@ def compare(base, vector: bool):
                 df = max(df, float(np.max(np.abs(s["force"] - b["force"]))))
                 du = max(du, float(np.max(np.abs(s["torque"] - b["torque"]))))
                 same &= bool(np.array_equal(s["status"], b["status"]))
-            out[(trim, c)] = (df, du, same, batch.simd)
+            out[(trim, c)] = (df, du, same)
     return out
 
 
-def test_scalar_libm_batch_is_the_scalar_loop_bit_for_bit(base):
-    for key, (df, du, same, simd) in compare(base, vector=False).items():
-        assert not simd
+def test_batch_is_the_scalar_loop_bit_for_bit(base):
+    for key, (df, du, same) in compare(base).items():
         assert df == 0.0 and du == 0.0 and same, key
 
 
-def test_vector_batch_within_tolerance_of_the_scalar_loop(base):
-    """The vector mode (libmvec) on these runs: within 1e-6 N, the same status bits. Not a
-    bound for every run (c_batch's note: a last-bit difference can grow in the closed loop
-    with the trim); what robustness and the study run is the exact mode above."""
-    res = compare(base, vector=True)
-    if not any(simd for *_, simd in res.values()):
-        pytest.skip("no vector math library here (libmvec): the scalar-libm test covers it")
-    for key, (df, du, same, _) in res.items():
-        assert df <= TOL_N and same, (key, df)
+def test_the_batch_lanes_are_vectorised(base, tmp_path):
+    """The point of the batch loop: GCC vectorises every lane loop (``#pragma omp simd``), the
+    elementary functions' included (a call left in one would keep it scalar), with flags that
+    change no value."""
+    import shutil
+    import subprocess
+
+    from firmware_sim.c_batch import BATCH_TEMPLATES, batch_cflags, batch_context
+    from firmware_sim.c_loop import loop_sources_of
+    from firmware_sim.cbuild import cached_drop
+
+    flags = batch_cflags()
+    assert "-ffp-contract=off" in flags and not any("fast-math" in f for f in flags)
+    if shutil.which("gcc") is None:
+        pytest.skip("no gcc")
+    loop = loop_for(base, 0)
+    src, cdef = loop_sources_of(BATCH_TEMPLATES, batch_context(
+        loop.numeric, list(loop.param_fields), loop.param_fields))
+    (tmp_path / "batch.c").write_text(src)
+    (tmp_path / "batch.h").write_text(cdef)
+    drop = cached_drop(loop.params, loop.numeric, list(loop.param_fields))
+    r = subprocess.run(["gcc", *flags, "-fopt-info-vec-optimized", "-c", "batch.c", "-I", str(drop),
+                        "-o", "batch.o"], cwd=tmp_path, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    done = {int(m.split(":")[1]) for m in r.stderr.splitlines() if "loop vectorized" in m}
+    # GCC names a line of the loop (its header or body): each pragma's loop is the code up to
+    # the next pragma or the end of the function
+    lines = src.splitlines()
+    pragmas = [i + 1 for i, ln in enumerate(lines) if ln.strip() == "#pragma omp simd"]
+    ends = pragmas[1:] + [len(lines) + 1]
+    ends = [min(e, next((i + 1 for i in range(p, len(lines)) if lines[i].startswith("}")),
+                        e)) for p, e in zip(pragmas, ends)]
+    assert len(pragmas) > 20
+    assert [p for p, e in zip(pragmas, ends) if not any(p < n < e for n in done)] == []
 
 
-def test_robustness_and_the_study_run_the_exact_batch_loop(base, monkeypatch):
-    """Both sweeps take their batch loop from batch_for without vector math: their JSON is
-    the scalar loop's bit for bit."""
+def test_robustness_and_the_study_run_the_batch_loop(base, monkeypatch):
+    """Both sweeps take their batch loop from batch_for: their JSON is the scalar loop's bit
+    for bit."""
     import firmware_sim.c_batch as cb
     from firmware_sim import robustness as rb
     from firmware_sim.robustness import run as rb_run
     from firmware_sim.study import runner
 
-    modes = []
+    used = []
     real = cb.batch_for
 
-    def spy(loop, vector=False):
-        modes.append(vector)
-        return real(loop, vector)
+    def spy(loop):
+        used.append(loop)
+        return real(loop)
 
     monkeypatch.setattr(rb_run, "batch_for", spy)
     monkeypatch.setattr(runner, "batch_for", spy)
@@ -108,7 +131,7 @@ def test_robustness_and_the_study_run_the_exact_batch_loop(base, monkeypatch):
     sc = SCENARIOS[0]
     job = runner.Job(0, base, (sc,), 20.0, "pid", "pid", False, (0,))
     runner.run_job(job)
-    assert modes and not any(modes)
+    assert len(used) >= 2
 
 
 def test_variants_drop_the_friction_law_no_lane_uses():
@@ -124,13 +147,15 @@ def test_variants_drop_the_friction_law_no_lane_uses():
         code = " ".join(e for s in v["stages"] if "defs" in s for _, e in s["defs"])
         for name in ("tanh(", "exp(", "sin(", "fmax(", "fmin(", "pp->"):
             assert name not in code, (v["index"], name)
+        # sin (ripple) goes through the vectorised core and libm's beyond its range
+        assert all(s["fixup"] == (s.get("func") in ("sin", "cos")) for s in v["stages"])
 
 
 def test_blocks_of_one_friction_law_are_the_scalar_loop(base):
     """Blocks whose lanes all take one friction law (the variants 0 and 1) and a mixed one,
-    bit for bit with the scalar libm; a last block of one lane."""
+    bit for bit; a last block of one lane."""
     loop = loop_for(base, 0)
-    batch = BatchLoop(loop, vector=False)
+    batch = BatchLoop(loop)
     karnopp = [sc for sc in SCENARIOS if sc.name == "guide-friction"][0]
     nominal = nominal_params(karnopp, base)
     runs = [{"scenario": build(karnopp, nominal, s), "seed": s} for s in range(WIDTH)]
@@ -143,21 +168,10 @@ def test_blocks_of_one_friction_law_are_the_scalar_loop(base):
 
 def test_bad_runs_are_refused(base):
     loop = loop_for(base, 0)
-    batch = BatchLoop(loop, vector=False)
+    batch = BatchLoop(loop)
     with pytest.raises(ValueError, match="delay_samples"):
         batch.run("pid", [{"scenario": "paper-step"}, {"scenario": "paper-step",
                                                         "delay_samples": 65}])
     with pytest.raises(ValueError, match="encoder_scale"):
         batch.run("pid", [{"scenario": "paper-step", "encoder_scale": -1.0}])
     assert batch.run("pid", []) == []
-
-
-def test_without_vector_math_a_clear_note_and_the_scalar_libm(monkeypatch, capsys):
-    import firmware_sim.c_batch as cb
-
-    monkeypatch.setattr(cb, "_links", lambda flags, libs: False)
-    monkeypatch.setattr(cb, "_NOTED", set())
-    flags, libs, simd = cb.batch_build_options()
-    assert not simd and libs == ("m",) and "mvec" not in libs
-    err = capsys.readouterr().err
-    assert "libmvec" in err and "scalar libm" in err

@@ -218,7 +218,7 @@ def test_bench_host_only_json(tmp_path, capsys):
     assert main(["bench", "--host-only", "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     for key in ("python_reference_steps_per_s", "cffi_sil_steps_per_s", "c_loop_steps_per_s",
-                "scalar_c_loop_plant_steps_per_s_core", "batch_exact_plant_steps_per_s_core",
-                "batch_vector_plant_steps_per_s_core", "batch_vector_speedup_vs_scalar"):
+                "scalar_c_loop_plant_steps_per_s_core", "batch_plant_steps_per_s_core",
+                "batch_speedup_vs_scalar"):
         assert doc["host"][key] > 0
     assert "batch" in capsys.readouterr().out
