@@ -366,8 +366,7 @@ def _bench(args: argparse.Namespace) -> int:
         host = bench.host_throughput(params)
         doc["host"] = host
         print()
-        for k, v in host.items():
-            print(f"{k:<34}{v:>14.1f}")
+        print(bench.host_text(host))
         doc["generate"] = {label: bench.generate_time(numeric, overrides)
                            for label, numeric, overrides in bench.GENERATE_CASES[:4]}
         print("\nasmcgen generate, cold (new process), all controllers: wall / CPU (s)")

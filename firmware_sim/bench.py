@@ -13,7 +13,8 @@ cycles at the stated wait states.
 
 Host figures (this machine): closed-loop controller steps per second with the Python
 reference, the generated C through cffi (software in the loop), and plant and controller both
-in C.
+in C; plant-steps per second per core of the scalar C loop and of the batch loop
+(``firmware_sim.c_batch``) in the same run, and their ratio.
 """
 from __future__ import annotations
 
@@ -187,7 +188,59 @@ def host_throughput(params: Params, repeat: int = 3) -> dict[str, float]:
             lambda: sum(len(loop.run("paper-step", "asmc_dob")["force"]) for _ in range(20))),
     }
     out["c_loop_speedup_vs_python"] = out["c_loop_steps_per_s"] / out["python_reference_steps_per_s"]
-    return out
+    return out | batch_throughput(loop, repeat)
+
+
+BATCH_RUNS = 64  # runs per call of the batch loop in the bench (4 blocks of 16)
+
+
+def batch_throughput(loop: CLoop, repeat: int = 3) -> dict[str, float]:
+    """Plant-steps per second per core of the scalar C loop and of the batch loop (its results
+    bit for bit), measured in the same run (alternately, best of ``repeat``), and the ratio.
+    A plant-step is one closed-loop sample, as in ``c_loop_steps_per_s`` (one controller step
+    and the plant's RK4 over the sample, 10 sub-steps); per core: CPU time of this process
+    (``process_time``, one thread), so other load on the machine counts less. ASMC-DOB on
+    paper-step, noise seeds 0 to ``BATCH_RUNS`` - 1; each figure includes the Python side of
+    a run (the scenario, the noise)."""
+    from firmware_sim.c_batch import batch_for
+
+    batch = batch_for(loop)
+    runs = [{"scenario": "paper-step", "seed": s} for s in range(BATCH_RUNS)]
+    batch.run("asmc_dob", runs)  # build and warm up
+    rates = {"scalar": 0.0, "batch": 0.0}
+
+    def rate(run) -> float:
+        t0 = time.process_time()
+        steps = run()
+        return steps / (time.process_time() - t0)
+
+    for _ in range(repeat):
+        rates["scalar"] = max(rates["scalar"], rate(lambda: sum(
+            len(loop.run("paper-step", "asmc_dob", seed=s)["force"]) for s in range(8))))
+        rates["batch"] = max(rates["batch"], rate(
+            lambda: sum(len(r["force"]) for r in batch.run("asmc_dob", runs))))
+    return {"scalar_c_loop_plant_steps_per_s_core": rates["scalar"],
+            "batch_plant_steps_per_s_core": rates["batch"],
+            "batch_speedup_vs_scalar": rates["batch"] / rates["scalar"]}
+
+
+BATCH_TARGET = (5e6, 8.0)  # issue 13: plant-steps/s per core, and the ratio to the scalar loop
+
+
+def host_text(host: dict[str, float]) -> str:
+    """The host figures as ``asmcgen bench`` prints them, with the issue's target row."""
+    out = [f"{k:<40}{v:>14.1f}" for k, v in host.items()]
+    if "batch_plant_steps_per_s_core" in host:
+        scalar, batch = (host[k] / 1e6 for k in ("scalar_c_loop_plant_steps_per_s_core",
+                                                 "batch_plant_steps_per_s_core"))
+        ratio = host["batch_speedup_vs_scalar"]
+        met = batch * 1e6 >= BATCH_TARGET[0] and ratio >= BATCH_TARGET[1]
+        out += ["", "issue target (batch loop, plant-steps/s per core, vs the scalar C loop "
+                "in the same run):",
+                f"  scalar {scalar:.2f} M; batch (bit for bit) {batch:.2f} M, {ratio:.1f}x; "
+                f"target >= {BATCH_TARGET[0] / 1e6:.0f} M and >= {BATCH_TARGET[1]:.0f}x: "
+                + ("met" if met else "not met")]
+    return "\n".join(out)
 
 
 # Cold generation cases: (label, numeric type, --set overrides). The first four are the
