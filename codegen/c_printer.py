@@ -100,3 +100,21 @@ class ControllerPrinter(C99CodePrinter):
     def _print_Not(self, expr):
         return f"(!{self.parenthesize(expr.args[0], 100)})"
 
+
+
+class CommissioningPrinter(ControllerPrinter):
+    """Prints the coefficient expressions of ``<c>_params_compute()`` (run at commissioning,
+    not in the step): the same printer, in double, with divisions (rationals and negative
+    integer powers) allowed."""
+
+    def _print_Rational(self, expr):
+        return f"({self.literal(float(expr.p))} / {self.literal(float(expr.q))})"
+
+    def _print_Pow(self, expr):
+        base, exp = expr.as_base_exp()
+        if exp.is_Integer and int(exp) < 0:
+            return f"({self.literal(1.0)} / ({self._print(base ** (-exp))}))"
+        if exp.is_Integer and int(exp) > 4:
+            b = self.parenthesize(base, sp.printing.precedence.PRECEDENCE["Mul"])
+            return "*".join([b] * int(exp))
+        return super()._print_Pow(expr)

@@ -257,6 +257,7 @@ def manifest(ctx: dict[str, Any], files: Sequence[str]) -> dict[str, Any]:
             "state_type": f"{n}_state_t", "params_type": f"{n}_params_t",
             "input_type": f"{n}_input_t", "output_type": f"{n}_output_t",
             "header": f"{n}.h", "source": f"{n}.c",
+            "tuning": _tuning_manifest(n, c["tuning"]),
             "discretisation": c["method"],
             "inputs": [field(f, range=ranges[f["name"]]) for f in c["inputs"]],
             "outputs": [field(f) for f in c["outputs"]] + [status],
@@ -289,6 +290,17 @@ def manifest(ctx: dict[str, Any], files: Sequence[str]) -> dict[str, Any]:
                          "force_n": [p["force_n"] for p in ctx["schedule"]["rows"]]}}
            if "schedule" in ctx else {}),
     }
+
+
+def _tuning_manifest(n: str, t: dict[str, Any]) -> dict[str, Any]:
+    """``<c>_params_compute()``: its files, types, the tuned fields with their ranges and the
+    error codes."""
+    return {"compute": f"{n}_params_compute", "header": f"{n}_params.h",
+            "source": f"{n}_params.c", "type": f"{n}_tuning_t",
+            "default": f"{n}_tuning_default", "status_type": f"{n}_tune_status_t",
+            "fields": [{"name": f["field"], "key": f["key"], "ctype": "double",
+                        "range": f["range"], "value": f["value"]} for f in t["tunables"]],
+            "codes": {e["name"]: e["value"] for e in t["codes"]}}
 
 
 def _file_lists(names: Sequence[str]) -> dict[str, list[str]]:

@@ -169,15 +169,38 @@ CORE_SCHEMA: dict[str, dict[str, Spec]] = {
 }
 
 
+# The section of commissioning ranges: ``"<section>.<key>" = {value = [lo, hi], ...}`` for a
+# parameter the drop's ``<c>_params_compute()`` may retune. Its keys are optional (only those
+# present are declared); a key is one of SHARED_TUNABLE or a number of a controller's section.
+TUNING = "tuning"
+SHARED_TUNABLE = ("drive.torque_limit_nm", "trim.gain_rad_s")
+
+
 def schema() -> dict[str, dict[str, Spec]]:
-    """Every section the tool accepts now: the core ones and one per registered controller."""
+    """Every section the tool accepts now: the core ones, one per registered controller and
+    [tuning] (whose keys are optional)."""
     full = dict(CORE_SCHEMA)
     for c in controllers.all_controllers():
-        if c.name in CORE_SCHEMA:
+        if c.name in CORE_SCHEMA or c.name == TUNING:
             raise ConfigError(f"{c.origin}: controller name '{c.name}' clashes with the "
                               f"parameter section [{c.name}]")
         full[c.name] = dict(c.section)
+    full[TUNING] = {dotted: Spec("range") for dotted in tunable_keys(full)}
     return full
+
+
+def tunable_keys(full: Mapping[str, Mapping[str, Spec]]) -> list[str]:
+    """The keys [tuning] may declare a range of: the shared ones, then every number of every
+    controller's section."""
+    own = [f"{c.name}.{k}" for c in controllers.all_controllers()
+           for k, spec in full[c.name].items() if spec.kind == "float"]
+    return [*SHARED_TUNABLE, *own]
+
+
+def tuning_ranges(params: "Params") -> dict[str, tuple[float, float]]:
+    """The declared commissioning ranges: dotted key -> (lo, hi), in schema order."""
+    declared = params.values.get(TUNING, {})
+    return {k: (float(v[0]), float(v[1])) for k, v in declared.items()}
 
 
 @dataclass(frozen=True)
@@ -205,7 +228,9 @@ class Params:
             values[section][key] = _check_value(self.origin, dotted, schema()[section][key],
                                                 value)
             sources[section][key] = "derived"
-        _check_cross(self.origin, values)
+        # a derived copy (a perturbation, a study's sample) may leave the declared
+        # commissioning ranges: the box of the format design then holds its value too
+        _check_cross(self.origin, values, tuning=False)
         return Params(values, sources, self.origin)
 
     def canonical_json(self) -> str:
@@ -218,6 +243,8 @@ class Params:
 
 def _split_key(dotted: str, origin: str) -> tuple[str, str]:
     parts = dotted.split(".")
+    if parts[0] == TUNING and len(parts) == 3 and all(parts):  # tuning.<section>.<key>
+        return TUNING, f"{parts[1]}.{parts[2]}"
     if len(parts) != 2 or not all(parts):
         raise ConfigError(f"{origin}: key '{dotted}': expected 'section.key', e.g. 'motor.turns'")
     return parts[0], parts[1]
@@ -245,6 +272,8 @@ def _check_value(origin: str, dotted: str, spec: Spec, value: Any) -> Any:
         if not isinstance(value, str) or value not in spec.choices:
             raise bad()
         return value
+    if spec.kind == "range":
+        return _check_range(origin, dotted, value)
     if isinstance(value, bool):
         raise bad()
     if spec.kind == "int":
@@ -265,8 +294,39 @@ def _check_value(origin: str, dotted: str, spec: Spec, value: Any) -> Any:
     return value
 
 
-def _check_cross(origin: str, values: Mapping[str, Mapping[str, Any]]) -> None:
-    """Rules that tie two keys together (a controller's own: Controller.check)."""
+def _check_range(origin: str, dotted: str, value: Any) -> list[float]:
+    """A [tuning] entry: [lo, hi], lo <= hi, both accepted by the key's own spec."""
+    section, key = dotted.split(".", 1)[1].split(".", 1)
+    spec = schema()[section][key]
+    expected = f"expected [lo, hi] with lo <= hi, each {spec.describe()}"
+    if (not isinstance(value, list) or len(value) != 2
+            or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value)):
+        raise ConfigError(f"{origin}: key '{dotted}' = {value!r}: {expected}")
+    lo, hi = (float(v) for v in value)
+    if not lo <= hi:
+        raise ConfigError(f"{origin}: key '{dotted}' = {value!r}: {expected}")
+    for v in (lo, hi):
+        _check_value(origin, dotted, spec, v)
+    return [lo, hi]
+
+
+def _check_tuning(origin: str, values: Mapping[str, Mapping[str, Any]]) -> None:
+    """Every declared range holds its parameter's nominal value."""
+    for dotted, (lo, hi) in values.get(TUNING, {}).items():
+        section, key = dotted.split(".")
+        nominal = values[section][key]
+        if not lo <= nominal <= hi:
+            raise ConfigError(
+                f"{origin}: key '{TUNING}.{dotted}' = [{lo:g}, {hi:g}]: expected a range "
+                f"that holds the nominal value {dotted} = {nominal:g}")
+
+
+def _check_cross(origin: str, values: Mapping[str, Mapping[str, Any]],
+                 tuning: bool = True) -> None:
+    """Rules that tie two keys together (a controller's own: Controller.check); ``tuning``:
+    also that every [tuning] range holds its nominal value."""
+    if tuning:
+        _check_tuning(origin, values)
     for c in controllers.all_controllers():
         if c.name in values:
             broken = c.check(values[c.name])
@@ -378,6 +438,8 @@ def load_params(path: str | Path | None = None, overrides: Iterable[str] = ()) -
         checked[section] = {}
         for key, spec in specs.items():
             dotted = f"{section}.{key}"
+            if section == TUNING and key not in values.get(section, {}):
+                continue  # a commissioning range is optional
             if key not in values.get(section, {}):
                 raise ConfigError(f"{origin}: missing key '{dotted}': expected {spec.describe()}")
             where = sources[section][key]

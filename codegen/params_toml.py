@@ -31,8 +31,18 @@ def toml_string(text: str) -> str:
     return '"' + "".join(out) + '"'
 
 
+def toml_key(key: str) -> str:
+    """A bare key, or a quoted one where it holds anything else (the dotted keys of
+    [tuning])."""
+    bare = key and all(ch.isalnum() or ch in "_-" for ch in key) and key.isascii()
+    return key if bare else toml_string(key)
+
+
 def toml_value(value: Any) -> str:
-    """The TOML literal of one parameter value (an int, a finite float or a string)."""
+    """The TOML literal of one parameter value (an int, a finite float, a string, or a list
+    of them: a [tuning] range)."""
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
     if isinstance(value, bool):
         raise TypeError(f"parameter value {value!r}: expected an int, a float or a string")
     if isinstance(value, int):
@@ -53,10 +63,11 @@ def params_toml(params: Params, header: Sequence[str] = ()) -> str:
         if lines:
             lines.append("")
         lines.append(f"[{section}]")
-        width = max(len(k) for k in specs)
-        for key in specs:
+        keys = [toml_key(k) for k in specs if k in params.values[section]]  # [tuning]: those
+        width = max((len(k) for k in keys), default=0)  # present
+        for key, text in zip((k for k in specs if k in params.values[section]), keys):
             value = params.values[section][key]
             source = params.sources[section][key]
-            lines.append(f"{key:<{width}} = {{value = {toml_value(value)}, "
+            lines.append(f"{text:<{width}} = {{value = {toml_value(value)}, "
                          f"source = {toml_string(source)}}}")
     return "\n".join(lines) + "\n"

@@ -10,7 +10,8 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class Spec:
-    """What one key accepts. ``kind`` is 'float', 'int' or 'choice'."""
+    """What one key accepts. ``kind`` is 'float', 'int', 'choice' or 'range' (a [tuning]
+    entry: [lo, hi] of the key it names)."""
 
     kind: str
     lo: float | None = None
@@ -21,6 +22,8 @@ class Spec:
     def describe(self) -> str:
         if self.kind == "choice":
             return "one of " + ", ".join(repr(c) for c in self.choices)
+        if self.kind == "range":
+            return "[lo, hi] with lo <= hi, holding the nominal value"
         what = "a finite number" if self.kind == "float" else "an integer"
         lo = "" if self.lo is None else (f"> {self.lo:g}" if self.lo_open else f">= {self.lo:g}")
         hi = "" if self.hi is None else f"<= {self.hi:g}"

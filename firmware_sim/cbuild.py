@@ -53,6 +53,15 @@ def cdef_from_manifest(man: Mapping[str, Any]) -> str:
         lines.append(f"void {c['step']}({c['state_type']} *st, const {c['input_type']} *in, "
                      f"{c['output_type']} *out);\n")
         lines.append(f"int32_t {c['selftest']}({ct} *max_dev);\n")
+        t = c.get("tuning")
+        if t is not None:  # <c>_params_compute() and its types
+            fields = t["fields"] or [{"name": "unused", "ctype": "double"}]
+            codes = ", ".join(f"{name.upper()}_TUNE_{k.upper()} = {v}" for k, v in t["codes"].items())
+            lines.append(f"typedef enum {{ {codes} }} {t['status_type']};\n")
+            lines.append(struct(fields, t["type"]))
+            lines.append(f"extern const {t['type']} {t['default']};\n")
+            lines.append(f"{t['status_type']} {t['compute']}(const {t['type']} *t, "
+                         f"{c['params_type']} *out);\n")
     ct = next(iter(man["controllers"].values()))["inputs"][0]["ctype"]
     lines.append(f"int32_t asmcgen_selftest({ct} *max_dev);\n")
     if "schedule" in man:

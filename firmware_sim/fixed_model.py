@@ -53,6 +53,8 @@ class FixedModel:
         self.prog = prog
         self.state = {s["name"]: 0 for s in prog.states}
         self.ready = False
+        # the params struct, raw by field: the generated defaults until a test or a
+        # commissioning step (<c>_params_compute()) puts others in
         self.params = {p["name"]: p["raw"] for p in prog.params}
         self.near_switch = False  # the last step had a switching quantity within its bound
         self._inputs = {i["name"]: i for i in prog.inputs}
@@ -64,8 +66,8 @@ class FixedModel:
         near = False
         for n in nodes:
             op = n.op
-            if op == "param":
-                v[n.id] = n.raw
+            if op == "param":  # a field of the params struct (self.params), or a literal
+                v[n.id] = self.params[n.id[3:]] if n.id.startswith("p->") else n.raw
             elif op == "input":
                 i = self._inputs[n.name]
                 x = raw_inputs[n.name]

@@ -77,9 +77,12 @@ def test_drop_rules(drops, numeric):
         no_float = {"float32": ("double",), "float64": (), "fixed": ("double", "float")}[numeric]
         if numeric == "fixed" and f.name.endswith(".h") and f.name not in ("asmcgen_fixed.h",):
             no_float = ()  # controller headers carry the TO_RAW/FROM_RAW test macros
+        commissioning = f.name.endswith(("_params.c", "_params.h"))
+        if commissioning:  # <c>_params_compute(): double arithmetic, in its own file
+            no_float = ()
         for bad in ("malloc", "free(", "printf", "alloca", *no_float):
             assert bad not in code, f"{f.name}: {bad}"
-        if numeric == "float32":
+        if numeric == "float32" and not commissioning:
             # every floating literal carries f
             for lit in re.findall(r"(?<![\w.])(\d+\.\d*(?:e[-+]?\d+)?|\d+e[-+]?\d+)(?![\w.])", code):
                 pytest.fail(f"{f.name}: literal without f: {lit}")

@@ -26,6 +26,9 @@ UNITLESS = {"pole_pairs", "pole_arc_coefficient", "turns", "coefficient", "k_pri
 def test_default_loads_and_covers_schema(params):
     assert set(params.values) == set(schema())
     for section, specs in schema().items():
+        if section == "tuning":  # commissioning ranges are optional: those declared
+            assert set(params.values[section]) <= set(specs) and params.values[section]
+            continue
         assert set(params.values[section]) == set(specs)
 
 
@@ -33,6 +36,7 @@ def test_every_value_has_unit_and_source():
     raw = tomllib.loads(default_params_path().read_text())
     for section, table in raw.items():
         for key, entry in table.items():
+            key = key.split(".")[-1]  # [tuning]: "<section>.<key>"
             assert key in UNITLESS or UNIT_SUFFIX.search(key), f"{section}.{key}: no unit in name"
             src = entry["source"]
             assert src.startswith(("Table 1", "assumed:", "paper")), f"{section}.{key}: {src}"

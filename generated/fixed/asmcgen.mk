@@ -1,5 +1,5 @@
 # asmcgen 0.1.0: Make fragment of this drop (fixed). GENERATED -- DO NOT EDIT.
-# Inputs sha256 5b91277f11f9b4c3ffb816e73052db88b13a3bb088a7accf6f0fd7897e4e66f0.
+# Inputs sha256 64c650ce0ed84c3b93d96e484d0646ee677cf6f6850af21ec7c72990e497b729.
 # Regenerate with: asmcgen generate --numeric fixed --controller all --cost generated/COST.md --config parameters.toml
 #
 # Use from the project's Makefile (GNU make):
@@ -15,7 +15,7 @@
 ASMCGEN_DIR ?= $(patsubst %/,%,$(dir $(lastword $(MAKEFILE_LIST))))
 
 # the controller library, the optional self-test (golden vectors), the example
-ASMCGEN_SOURCES := $(addprefix $(ASMCGEN_DIR)/,asmc_dob.c pid.c pid_ff.c smc.c)
+ASMCGEN_SOURCES := $(addprefix $(ASMCGEN_DIR)/,asmc_dob.c asmc_dob_params.c pid.c pid_ff.c pid_ff_params.c pid_params.c smc.c smc_params.c)
 ASMCGEN_SELFTEST_SOURCES := $(addprefix $(ASMCGEN_DIR)/,asmcgen_selftest.c)
 ASMCGEN_EXAMPLE_SOURCES := $(addprefix $(ASMCGEN_DIR)/,example_integration.c)
 ASMCGEN_HEADERS := $(wildcard $(ASMCGEN_DIR)/*.h)

@@ -1,5 +1,5 @@
 # asmcgen 0.1.0: Make fragment of this drop (float32). GENERATED -- DO NOT EDIT.
-# Inputs sha256 30d182191775c6afe4541a289b9fa68893b862169cf54ed1cb24f4557c010cd9.
+# Inputs sha256 ec5d627d0760c124285c50e02756aaec49e42f0cab2fdbdba0bca7309ff65454.
 # Regenerate with: asmcgen generate --numeric float32 --controller all --cost generated/COST.md --config parameters.toml
 #
 # Use from the project's Makefile (GNU make):
@@ -15,7 +15,7 @@
 ASMCGEN_DIR ?= $(patsubst %/,%,$(dir $(lastword $(MAKEFILE_LIST))))
 
 # the controller library, the optional self-test (golden vectors), the example
-ASMCGEN_SOURCES := $(addprefix $(ASMCGEN_DIR)/,asmc_dob.c pid.c pid_ff.c smc.c)
+ASMCGEN_SOURCES := $(addprefix $(ASMCGEN_DIR)/,asmc_dob.c asmc_dob_params.c pid.c pid_ff.c pid_ff_params.c pid_params.c smc.c smc_params.c)
 ASMCGEN_SELFTEST_SOURCES := $(addprefix $(ASMCGEN_DIR)/,asmcgen_selftest.c)
 ASMCGEN_EXAMPLE_SOURCES := $(addprefix $(ASMCGEN_DIR)/,example_integration.c)
 ASMCGEN_HEADERS := $(wildcard $(ASMCGEN_DIR)/*.h)

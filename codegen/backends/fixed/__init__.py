@@ -33,6 +33,8 @@ TEMPLATES = (
     ("fixed.h.j2", "asmcgen_fixed.h", "drop"),
     ("fixed_controller.h.j2", "{name}.h", "controller"),
     ("fixed_controller.c.j2", "{name}.c", "controller"),
+    ("params.h.j2", "{name}_params.h", "controller"),
+    ("params.c.j2", "{name}_params.c", "controller"),
     ("fixed_vectors.h.j2", "{name}_vectors.h", "controller"),
     ("selftest.h.j2", "asmcgen_selftest.h", "drop"),
     ("fixed_selftest.c.j2", "asmcgen_selftest.c", "drop"),
@@ -100,6 +102,7 @@ class FixedBackend(Backend):
         from codegen.backends.fixed.program import check_increments
         from codegen.backends.fixed.sensors import sensor_helpers
         from codegen.derive_control import system_for
+        from codegen.tuning import box, compute_context
         from codegen.vectors import fixed_golden_cases, fixed_guard_cases
 
         ctrl_ctx, vectors = [], {}
@@ -111,6 +114,11 @@ class FixedBackend(Backend):
             except ValueError as exc:
                 raise BackendError(str(exc)) from None
             ctx = fixed_controller_context(prog, system.doc, system.method, system.sample_time_s)
+            b = box(params, name, system)
+            ctx["tuning"] = compute_context(
+                b, system, [{"name": p["name"], "expr": prog.param_exprs[p["name"]],
+                             "frac": p["frac"], "lo_raw": p["lo_raw"], "hi_raw": p["hi_raw"]}
+                            for p in prog.params], self.ctype)
             try:
                 ctx["sensors"] = [h.context() for h in sensor_helpers(params, ctx["inputs"])]
             except ValueError as exc:

@@ -11,19 +11,22 @@ states to get the named intermediates.
 from __future__ import annotations
 
 import math
+from typing import Mapping
 
 import sympy as sp
 
 from codegen.backends.fixed.intervals import Interval
 from codegen.backends.fixed.ir import FixedProgram
 from codegen.backends.fixed.program import build_program, check_increments
-from codegen.backends.fixed.ranges import strip_freeze
+from codegen.backends.fixed.ranges import state_ranges, strip_freeze
 from codegen.backends.fixed.report import explain_text
 from codegen.backends.inputs import input_ranges
 from codegen import controllers
 from codegen.derive_control import param_values, system_for
+from codegen.discrete import DiscreteSystem
 from codegen.evidence import Evidence
 from codegen.params import Params
+from codegen.tuning import Box, box
 
 ENVELOPE_SCENARIOS = ("paper-step", "disturbance", "mismatch")
 
@@ -52,14 +55,40 @@ def simulated_envelope(params: Params, name: str, evidence: Evidence) -> dict[st
 _CACHE: dict[tuple[str, str, int], FixedProgram] = {}
 
 
+def box_state_ranges(system: DiscreteSystem, b: Box, input_ranges: Mapping[str, Interval],
+                     envelope: Mapping[str, Interval]) -> dict[str, tuple[Interval, str]]:
+    """The states' ranges over the box of commissioning ranges: the hull over points of the
+    tuned parameters a linear block's update holds (the corners and a grid between them), at
+    each of them the block's matrix at that point and every parameter and coefficient as its
+    interval over the rest of the box (clamps, the inputs of every block); at the nominal
+    values when nothing is tuned."""
+    names = [*b.law, *(s.name for s, _ in system.coefficients)]
+    blocks = {law.signal.name for law in system.continuous.states if law.block}
+    step = dict((s.name, e) for s, e in system.step)
+    in_blocks = set().union(*(b.resolve(step[f"{m}_next"]).free_symbols for m in blocks))
+    out: dict[str, tuple[Interval, str]] = {}
+    for point in b.grid(sorted(in_blocks & {t.symbol for t in b.tunables}, key=str)):
+        fixed = {t.symbol: point[t.field] for t in b.tunables if t.symbol in in_blocks}
+        spans = {k: b.span(sp.Symbol(k, real=True), fixed) for k in names}
+        for k, (iv, source) in state_ranges(system, b.at(point), input_ranges, envelope,
+                                            spans).items():
+            out[k] = (iv.hull(out[k][0]), source) if k in out else (iv, source)
+    return out
+
+
 def fixed_program(params: Params, name: str, evidence: Evidence) -> FixedProgram:
-    """The integer program of one controller (cached per parameter hash and controller)."""
+    """The integer program of one controller (cached per parameter hash and controller): its
+    formats hold every parameter set of the box of commissioning ranges ([tuning])."""
     key = (params.sha256(), name, id(controllers.get(name)))
     if key not in _CACHE:
         system = system_for(params, name)
+        b = box(params, name, system)
+        envelope = simulated_envelope(params, name, evidence)
         _CACHE[key] = build_program(system, param_values(name, params), input_ranges(params),
-                                    simulated_envelope(params, name, evidence),
-                                    params["fixed.margin_pct"] / 100.0)
+                                    envelope, params["fixed.margin_pct"] / 100.0,
+                                    span=b.span if b.tunables else None,
+                                    ranges=box_state_ranges(system, b, input_ranges(params),
+                                                            envelope))
     return _CACHE[key]
 
 

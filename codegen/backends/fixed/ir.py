@@ -76,6 +76,9 @@ class FixedProgram:
     next_state: dict[str, str]  # state -> node id
     reset_state: dict[str, str]
     explain: list[dict[str, Any]] = field(default_factory=list)
+    # params field -> its SymPy expression in the law's parameters and hoisted coefficients
+    # (what <c>_params_compute() evaluates)
+    param_exprs: dict[str, Any] = field(default_factory=dict)
 
     def node(self, nid: str) -> Node:
         return self._index[nid]

@@ -10,8 +10,9 @@ quantised with the fractional bits that put its product on the accumulator unshi
 """
 from __future__ import annotations
 
+import hashlib
 import math
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import sympy as sp
 
@@ -30,6 +31,35 @@ COEF_BITS = 18
 DELTA_BITS = 8
 
 
+def _number_text(n: sp.Number) -> str:
+    if n.is_Integer:
+        return str(int(n))
+    if n.is_Rational:
+        return f"{n.p}_{n.q}"
+    return repr(float(n)).replace(".", "p").replace("-", "m").replace("+", "")
+
+
+def coef_name(expr: sp.Expr) -> str:
+    """The params field name of a coefficient derived from parameters: the parameter's own
+    name, ``neg_<x>`` for -x, ``<x>_m1`` for x - 1, ``<x>_<y>`` for a product (a C
+    identifier; a hash of the expression where it has no such form)."""
+    if isinstance(expr, sp.Symbol):
+        return expr.name
+    if expr.could_extract_minus_sign():
+        return "neg_" + coef_name(-expr)
+    if expr.is_Add:
+        num, rest = expr.as_coeff_Add()
+        if num != 0 and not rest.is_Add:
+            return f"{coef_name(rest)}_{'p' if num > 0 else 'm'}{_number_text(abs(num))}"
+    if expr.is_Mul:
+        num, rest = expr.as_coeff_Mul()
+        if num != 1:
+            return f"{coef_name(rest)}_x{_number_text(num)}"
+        if all(isinstance(f, sp.Symbol) for f in expr.args):
+            return "_".join(f.name for f in sorted(expr.args, key=sp.default_sort_key))
+    return "k_" + hashlib.sha256(sp.srepr(expr).encode()).hexdigest()[:8]
+
+
 def _rmul(a: Node, b: Node) -> tuple[int, int]:
     p = [a.rlo * b.rlo, a.rlo * b.rhi, a.rhi * b.rlo, a.rhi * b.rhi]
     return min(p), max(p)
@@ -46,8 +76,16 @@ class Lowering:
     """
 
     def __init__(self, params: Mapping[str, float], margin: float, prefix: str,
-                 shared: dict[tuple[str, int], "Node"]):
+                 shared: dict[tuple[str, int], "Node"],
+                 exprs: dict[str, sp.Expr] | None = None,
+                 span: Callable[[sp.Expr], Interval] | None = None):
         self.params = params
+        # every named coefficient's expression in the parameters (and hoisted coefficients),
+        # shared like ``shared``; ``span``: its range over the box of commissioning ranges
+        # (its nominal value when no parameter is tuned)
+        self.exprs = {} if exprs is None else exprs
+        self.span = span
+        self.coef_exprs: dict[str, sp.Expr] = {}
         self.margin = margin
         self.nodes: list[Node] = []
         self.memo: dict[Any, str] = {}
@@ -69,12 +107,57 @@ class Lowering:
         return self.by_id[nid]
 
     # -- coefficients -------------------------------------------------------------------
-    def coef(self, value: float, name: str = "") -> str:
+    def coef(self, value: float, name: str = "", expr: sp.Expr | None = None) -> str:
+        """A free coefficient; ``expr``: what it is in the parameters (a coefficient derived
+        from a parameter gets a field name from it, never a literal)."""
+        if expr is None:
+            expr = sp.Symbol(name, real=True) if name else sp.Float(value)
+        if not name and expr.free_symbols:
+            name = coef_name(expr)
+        if name:
+            self.exprs.setdefault(name, expr)
         key = ("coef", name, value)
         if key not in self.memo:
             self.memo[key] = self.add(Node(self.new_id(), "coef", None, Interval(value, value),
                                            name=name))
+            self.coef_exprs[self.memo[key]] = expr
         return self.memo[key]
+
+    def coef_expr(self, c: str) -> sp.Expr:
+        return self.coef_exprs[c]
+
+    def coef_span(self, c: str) -> Interval:
+        """Range of free coefficient ``c`` over the box of commissioning ranges."""
+        nc = self.n(c)
+        if not nc.name or self.span is None:
+            return nc.iv
+        return self.span(self.exprs[nc.name]).hull(nc.iv)
+
+    def coef_mag(self, c: str) -> float:
+        return self.coef_span(c).mag
+
+    def coef_least(self, c: str) -> float:
+        """The smallest |value| of ``c`` over the box that its significant bits are counted
+        at (its largest where the range holds 0), so that the format does not depend on
+        where in the box the nominal value lies."""
+        span = self.coef_span(c)
+        return min(abs(span.lo), abs(span.hi)) if span.lo > 0 or span.hi < 0 else span.mag
+
+    def operand(self, c: str, frac: int) -> str:
+        """Coefficient ``c`` as an operand of a comparison, clamp or selection at ``frac``: the
+        negation of a parameter's field is computed from that field in the step (-x of the
+        same p->x), so that a symmetric bound stays symmetric whatever the struct holds."""
+        e = self.coef_expr(c)
+        if e.could_extract_minus_sign() and isinstance(-e, sp.Symbol) and (-e).name in self.params:
+            pos = self.coef_at(self.coef(-self.n(c).iv.lo, (-e).name), frac)
+            key = ("negate", pos)
+            if key not in self.memo:
+                x = self.n(pos)
+                self.memo[key] = self.add(Node(
+                    self.new_id(), "sum", frac, -x.iv, x.err, terms=((-1, pos, None),),
+                    acc_frac=frac, sat=False, mag=2**31, rlo=-x.rhi, rhi=-x.rlo))
+            return self.memo[key]
+        return self.coef_at(c, frac)
 
     def is_coef(self, nid: str) -> bool:
         return self.n(nid).op == "coef"
@@ -89,8 +172,12 @@ class Lowering:
         if name:
             key = (name, frac)
             if key not in self.shared:
-                self.shared[key] = Node(f"p->{name}@{frac}", "param", frac, Interval(value, value),
-                                        err=err, name=name, raw=raw, rlo=raw, rhi=raw)
+                span = self.coef_span(c)
+                if span.lo != span.hi:  # retunable: any value of its range, rounded
+                    err = max(err, 2.0 ** -(frac + 1))
+                self.shared[key] = Node(f"p->{name}@{frac}", "param", frac, span,
+                                        err=err, name=name, raw=raw, rlo=quantise(span.lo, frac),
+                                        rhi=quantise(span.hi, frac))
             node = self.shared[key]
             if node.id not in self.by_id:
                 self.add(node)
@@ -103,8 +190,7 @@ class Lowering:
 
     def _fit(self, c: str, frac: int) -> str:
         """Coefficient at ``frac`` or, if it does not fit there, at the most bits it fits."""
-        v = abs(self.n(c).iv.lo)
-        return self.coef_at(c, min(frac, frac_for(v, 0.0)))
+        return self.coef_at(c, min(frac, frac_for(self.coef_mag(c), 0.0)))
 
     # -- operations -------------------------------------------------------------------
     def sum(self, terms: Sequence[tuple[int, str, str | None]], name: str = "",
@@ -130,6 +216,7 @@ class Lowering:
         # normalise: coefficient first; coefficient products folded
         kinds: list[tuple[int, str | None, str | None]] = []  # (sign, coef, node)
         const = 0.0
+        const_expr = sp.S.Zero
         flat = []
         for sign, a, b in terms:  # a node that is itself a sum of nodes: its terms, inline
             na = self.n(a)
@@ -144,25 +231,30 @@ class Lowering:
             if self.is_coef(a) and (b is None or self.is_coef(b)):
                 v = self.n(a).iv.lo * (self.n(b).iv.lo if b is not None else 1.0)
                 const += sign * v
+                const_expr += sign * self.coef_expr(a) * (self.coef_expr(b) if b is not None
+                                                          else 1)
             elif self.is_coef(a):
                 kinds.append((sign, a, b))
             else:
                 kinds.append((sign, None, a) if b is None else (sign, a, b))
         if not kinds:
-            nid = self.coef(const)
+            nid = self.coef(const, expr=const_expr if const_expr.free_symbols else None)
             self.memo[key] = nid
             return nid
         if const != 0.0:
-            kinds.append((1 if const > 0 else -1, self.coef(abs(const)), None))
+            cs = 1 if const > 0 else -1
+            kinds.append((cs, self.coef(abs(const), expr=(cs * const_expr
+                                                          if const_expr.free_symbols else None)),
+                          None))
         iv = Interval(0.0, 0.0)
         bound = 0.0  # largest |value| of the sum for any state bit pattern
         for sign, a, b in kinds:
             if a is None:
                 t_iv, t_b = self.n(b).iv, self.n(b).bound()
             elif b is None:
-                t_iv, t_b = self.n(a).iv, abs(self.n(a).iv.lo)
+                t_iv, t_b = self.coef_span(a), self.coef_mag(a)
             elif self.is_coef(a):
-                t_iv, t_b = self.n(a).iv * self.n(b).iv, abs(self.n(a).iv.lo) * self.n(b).bound()
+                t_iv, t_b = self.coef_span(a) * self.n(b).iv, self.coef_mag(a) * self.n(b).bound()
             else:
                 t_iv, t_b = self.n(a).iv * self.n(b).iv, self.n(a).bound() * self.n(b).bound()
             iv = iv + (t_iv if sign > 0 else -t_iv)
@@ -242,8 +334,7 @@ class Lowering:
         out = 0
         for _, a, b in kinds:
             if a is not None and b is not None and self.is_coef(a) and self.n(b).op != "sgn":
-                v = abs(self.n(a).iv.lo)
-                out = max(out, acc - self.n(b).frac - frac_for(v, 0.0))
+                out = max(out, acc - self.n(b).frac - frac_for(self.coef_mag(a), 0.0))
         return out
 
     def _own_plus_delta(self, kinds, frac: int, own: str) -> str | None:
@@ -255,8 +346,9 @@ class Lowering:
             if not found and sign > 0 and b == own and a is not None and self.is_coef(a):
                 found = True
                 c = self.n(a).iv.lo - 1.0
-                if c != 0.0:
-                    rest.append((1 if c > 0 else -1, self.coef(abs(c)), own))
+                e = self.coef_expr(a) - 1
+                if c != 0.0 or e.free_symbols:
+                    rest.append((1, self.coef(c, expr=e if e.free_symbols else None), own))
                 continue
             rest.append((sign, b, None) if a is None else (sign, a, b))
         if not found or not rest:
@@ -293,21 +385,21 @@ class Lowering:
             elif b is None:  # a constant
                 c = self._fit(a, acc)
                 resolved.append((sign, c, None))
-                native, tlo = self.n(c).frac, self.n(c).raw
-                thi = tlo
+                native, tlo, thi = self.n(c).frac, self.n(c).rlo, self.n(c).rhi
             elif self.is_coef(a):
                 if sign < 0:  # -c * x: the negated coefficient, so that products only add
                     na = self.n(a)
-                    a = self.coef(-na.iv.lo, f"neg_{na.name}" if na.name else "")
+                    a = self.coef(-na.iv.lo, f"neg_{na.name}" if na.name else "",
+                                  expr=-self.coef_expr(a))
                     sign = 1
                 x = self.n(b)
-                v = abs(self.n(a).iv.lo)
-                p = min(acc - x.frac, frac_for(v, 0.0))
+                v = self.coef_least(a)
+                p = min(acc - x.frac, frac_for(self.coef_mag(a), 0.0))
                 bits = math.log2(v) + p if v > 0 else float("inf")
                 if x.op == "sgn":  # c * sgn(y): c at the result's format (enters like a node)
-                    p = min(frac, frac_for(v, 0.0))
+                    p = min(frac, frac_for(self.coef_mag(a), 0.0))
                 elif bits < COEF_BITS:
-                    p = min(frac_for(v, 0.0), p + math.ceil(COEF_BITS - bits))
+                    p = min(frac_for(self.coef_mag(a), 0.0), p + math.ceil(COEF_BITS - bits))
                 c = self.coef_at(a, p)
                 resolved.append((sign, c, b))
                 native = self.n(c).frac + x.frac
@@ -326,7 +418,7 @@ class Lowering:
 
     def convert(self, a: str, frac: int, name: str = "") -> str:
         if self.is_coef(a):
-            return self.coef_at(a, frac)
+            return self.operand(a, frac)
         na = self.n(a)
         if na.frac == frac:
             return a
@@ -345,19 +437,19 @@ class Lowering:
         rounding), a coefficient quantised there, anything else converted."""
         na = self.n(a)
         if na.op == "coef":
-            return self.coef_at(a, frac)
+            return self.operand(a, frac)
         if na.frac == frac:
             return a
-        if na.op == "sum" and frac <= na.acc_frac:
+        if na.op == "sum" and na.src and frac <= na.acc_frac:
             return self.sum(na.src, frac=frac)
         return self.convert(a, frac)
 
     def _pair(self, a: str, b: str) -> tuple[str, str]:
         """A coefficient operand takes the other operand's format."""
         if self.is_coef(a) and not self.is_coef(b):
-            a = self.coef_at(a, self.n(b).frac)
+            a = self.operand(a, self.n(b).frac)
         elif self.is_coef(b) and not self.is_coef(a):
-            b = self.coef_at(b, self.n(a).frac)
+            b = self.operand(b, self.n(a).frac)
         return a, b
 
     def _raws(self, a: str, frac: int) -> tuple[int, int]:
@@ -374,7 +466,9 @@ class Lowering:
     def minmax(self, op: str, a: str, b: str, frac: int | None = None) -> str:
         pick = min if op == "min" else max
         if self.is_coef(a) and self.is_coef(b):
-            return self.coef(pick(self.n(a).iv.lo, self.n(b).iv.lo))
+            e = (sp.Min if op == "min" else sp.Max)(self.coef_expr(a), self.coef_expr(b))
+            return self.coef(pick(self.n(a).iv.lo, self.n(b).iv.lo),
+                             expr=e if e.free_symbols else None)
         if frac is not None:
             a, b = self.at(a, frac), self.at(b, frac)
         a, b = self._pair(a, b)
@@ -393,7 +487,9 @@ class Lowering:
     def unary(self, op: str, a: str) -> str:
         if self.is_coef(a):
             v = self.n(a).iv.lo
-            return self.coef(abs(v) if op == "abs" else float((v > 0) - (v < 0)))
+            e = (sp.Abs if op == "abs" else sp.sign)(self.coef_expr(a))
+            return self.coef(abs(v) if op == "abs" else float((v > 0) - (v < 0)),
+                             expr=e if e.free_symbols else None)
         key = (op, a)
         if key in self.memo:
             return self.memo[key]
@@ -546,17 +642,19 @@ class Lowering:
         value = float(coeff)
         names = []
         ids = []
+        expr = coeff
         for f in factors:
             nid = self.lower(f)
             if self.is_coef(nid):
                 value *= self.n(nid).iv.lo
                 names.append(self.n(nid).name)
+                expr = expr * self.coef_expr(nid)
             else:
                 ids.append(nid)
         if len(names) == 1 and coeff == 1 and names[0]:
-            c = self.coef(value, names[0])  # a named parameter on its own keeps its name
+            c = self.coef(value, names[0], expr=expr)  # a named one on its own keeps its name
         else:
-            c = self.coef(value)
+            c = self.coef(value, expr=expr if expr.free_symbols else None)
         if value != 1.0 or not ids:
             ids.insert(0, c)
         while len(ids) > 2:

@@ -5,7 +5,7 @@ meaningful increment.
 """
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import sympy as sp
 
@@ -30,19 +30,25 @@ def _copied_input(expr: sp.Basic | None, state: str, input_frac: Mapping[str, in
 
 def build_program(system: DiscreteSystem, values: Mapping[str, float],
                   input_ranges: Mapping[str, Interval], envelope: Mapping[str, Interval],
-                  margin: float) -> FixedProgram:
+                  margin: float, span: Callable[[sp.Expr], Interval] | None = None,
+                  ranges: Mapping[str, tuple[Interval, str]] | None = None) -> FixedProgram:
+    """``span``: the range of a parameter expression over the box of commissioning ranges
+    (None: every parameter at its value); ``ranges``: the states' ranges over that box
+    (None: ``state_ranges`` at the values)."""
     coeffs = system.coefficient_values(values)
     known = {**values, **coeffs}
-    ranges = state_ranges(system, values, input_ranges, envelope)
+    if ranges is None:
+        ranges = state_ranges(system, values, input_ranges, envelope)
     used: set[str] = set()
     for _, e in (*system.step, *system.reset):
         used |= {s.name for s in e.free_symbols}
 
     pvalues = {name: v for name, v in known.items() if name in used}
     shared: dict[tuple[str, int], Node] = {}
+    exprs: dict[str, sp.Expr] = {}
 
     def start(prefix: str) -> Lowering:
-        return Lowering(pvalues, margin, prefix, shared)
+        return Lowering(pvalues, margin, prefix, shared, exprs, span)
 
     inputs = []
     for s in system.inputs:
@@ -127,13 +133,19 @@ def build_program(system: DiscreteSystem, values: Mapping[str, float],
     for name, _ in in_use:
         count[name] = count.get(name, 0) + 1
     rename, params = {}, []
+    param_exprs: dict[str, sp.Expr] = {}  # field -> its expression in the law's parameters
     for name, frac in in_use:
         node = shared[(name, frac)]
         fname = name if count[name] == 1 else f"{name}_q{frac}"
         rename[node.id] = f"p->{fname}"
+        expr = exprs[name]
         params.append({"name": fname, "frac": frac, "raw": node.raw,
                        "param": f"-{name[4:]}" if name.startswith("neg_") else name,
-                       "value": node.iv.lo, "error": node.err})
+                       "value": float(expr.xreplace({sp.Symbol(k, real=True): v
+                                                     for k, v in known.items()})),
+                       "error": node.err, "range": node.iv, "lo_raw": node.rlo,
+                       "hi_raw": node.rhi})
+        param_exprs[fname] = expr
     step_live = renamed(step_live, rename)
     reset_live = renamed(reset_live, rename)
     r = lambda nid: rename.get(nid, nid)  # noqa: E731
@@ -142,7 +154,7 @@ def build_program(system: DiscreteSystem, values: Mapping[str, float],
     next_state = {k: r(v) for k, v in next_state.items()}
     reset_state = {k: r(v) for k, v in reset_state.items()}
     prog = FixedProgram(system.name, margin, inputs, states, params, step_live, reset_live,
-                        [], flags, next_state, reset_state)
+                        [], flags, next_state, reset_state, param_exprs=param_exprs)
     prog.index()
     for o in outputs:
         node = prog.node(o["node"])

@@ -59,11 +59,15 @@ def _bibo(J: np.ndarray, g: list[Interval], x0: list[Interval], steps: int = 200
 
 def state_ranges(system: DiscreteSystem, values: Mapping[str, float],
                  input_ranges: Mapping[str, Interval],
-                 envelope: Mapping[str, Interval]) -> dict[str, tuple[Interval, str]]:
-    """Range and its source ("clamp", "bounded-input bound", "simulated envelope") per state."""
+                 envelope: Mapping[str, Interval],
+                 spans: Mapping[str, Interval] | None = None) -> dict[str, tuple[Interval, str]]:
+    """Range and its source ("clamp", "bounded-input bound", "simulated envelope") per state.
+    ``spans``: parameters and coefficients as intervals (their commissioning ranges) for the
+    clamps and the inputs of the blocks; a block's matrix is taken at ``values``."""
     coeffs = system.coefficient_values(values)
     known = {**values, **coeffs}
     env: dict[str, Interval] = {k: Interval(v, v) for k, v in known.items()}
+    env.update(spans or {})
     env.update(input_ranges)
     out: dict[str, tuple[Interval, str]] = {}
     step = dict((s.name, e) for s, e in system.step)
@@ -86,8 +90,7 @@ def state_ranges(system: DiscreteSystem, values: Mapping[str, float],
         blocks.setdefault(law.block or law.signal.name, []).append(law.signal.name)
     for law in system.continuous.states:
         if law.clamp is not None:
-            lo = float(law.clamp[0].subs({sp.Symbol(k, real=True): v for k, v in known.items()}))
-            hi = float(law.clamp[1].subs({sp.Symbol(k, real=True): v for k, v in known.items()}))
+            lo, hi = interval_of(law.clamp[0], env).lo, interval_of(law.clamp[1], env).hi
             out[law.signal.name] = (Interval(lo, hi), "clamp")
             env[law.signal.name] = Interval(lo, hi)
             done.add(law.signal.name)

@@ -1,5 +1,6 @@
 """The format table of a fixed-point program (``asmcgen generate --numeric fixed --explain``):
-per signal its range, format, resolution, worst-case error and where the range comes from."""
+per signal and params field its range (a field's: over the box of commissioning ranges),
+format, resolution, worst-case error and where the range comes from."""
 from __future__ import annotations
 
 from typing import Any, Mapping, Sequence
@@ -19,6 +20,11 @@ def explain_rows(prog: FixedProgram) -> list[dict[str, Any]]:
     for o in prog.outputs:
         rows.append({"signal": f"out.{o['name']}", "range": o["range"], "frac": o["frac"],
                      "error": o["error"], "source": "interval arithmetic"})
+    for p in prog.params:  # the range over the box of commissioning ranges ([tuning])
+        tuned = p["range"].lo != p["range"].hi
+        rows.append({"signal": f"param.{p['name']}", "range": p["range"], "frac": p["frac"],
+                     "error": p["error"],
+                     "source": f"[tuning] box, nominal {p['value']:.6g}" if tuned else "fixed"})
     for n in prog.step:
         if n.op in ("sgn", "gt", "eq"):
             rows.append({"signal": f"switch {n.label}", "range": None, "frac": None,
