@@ -155,9 +155,26 @@ def _controllers_context(params: Params, numeric: str, controllers: Sequence[str
         raise GenerateError(checks.refusal(problems))
     try:
         ctrl_ctx, vectors = backend.controllers_context(params, controllers, evidence)
+        for ctx in ctrl_ctx:
+            ctx["tuning"] = _tuning_context(params, backend, ctx, evidence)
     except BackendError as exc:
         raise GenerateError(str(exc)) from None
     return _finish_context(params, backend, controllers, ctrl_ctx, vectors)
+
+
+def _tuning_context(params: Params, backend: Backend, ctx: dict[str, Any],
+                    evidence: Evidence) -> dict[str, Any]:
+    """``<c>_params_compute()`` of one controller (``codegen.tuning``), with the checks of
+    ``codegen.checks`` that a tuned value can break."""
+    from codegen.derive_control import system_for
+    from codegen.tuning import box, compute_context
+
+    name = ctx["name"]
+    system = system_for(params, name)
+    out = compute_context(box(params, name, system), system,
+                          backend.tuning_fields(params, name, evidence, ctx), backend.ctype,
+                          get_backend("float64"), checks.block_limits(system))
+    return {**out, **backend.tuning_limits()}
 
 
 def _finish_context(params: Params, backend: Backend, controllers: Sequence[str],

@@ -168,16 +168,15 @@ def box(params: Params, name: str, system: DiscreteSystem) -> Box:
 
 # -- the C of <c>_params_compute() --------------------------------------------------------------
 def compute_context(b: Box, system: DiscreteSystem, fields: Sequence[Mapping[str, Any]],
-                    ctype: str) -> dict[str, Any]:
+                    ctype: str, double, limits: Sequence[Any]) -> dict[str, Any]:
     """Render context of ``<c>_params_compute()``: the tuned inputs, the CSE'd double
     expressions of every params field a tuned value reaches (``fields``: name, expr, and for
-    fixed point frac, lo_raw, hi_raw), the pole checks. The other fields keep their
-    generated defaults."""
-    from codegen.backends import BACKENDS
+    fixed point frac, lo_raw, hi_raw), the pole checks (``limits``: the system's
+    ``checks.block_limits``). The other fields keep their generated defaults. ``double``:
+    the float64 back end (its literals and printer types)."""
     from codegen.c_printer import CommissioningPrinter
-    from codegen.checks import block_limits
 
-    lit = BACKENDS["float64"].literal
+    lit = double.literal
     syms = {t.symbol for t in b.tunables}
     chosen = []
     for f in fields:
@@ -185,7 +184,7 @@ def compute_context(b: Box, system: DiscreteSystem, fields: Sequence[Mapping[str
         if e.free_symbols & syms:
             chosen.append((f, e))
     poles = []
-    for lim in block_limits(system):
+    for lim in limits:
         for p in lim.poles or ():
             e = b.resolve(p)
             if not e.free_symbols & syms:
@@ -196,7 +195,7 @@ def compute_context(b: Box, system: DiscreteSystem, fields: Sequence[Mapping[str
             poles.append({"block": lim.block, "rule": lim.rule, "bound": lit(lim.bound), "e": e})
     exprs = [e for _, e in chosen] + [p["e"] for p in poles]
     reps, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("w"), optimizations=None)
-    printer = CommissioningPrinter(BACKENDS["float64"],
+    printer = CommissioningPrinter(double,
                                    {t.field: f"t->{t.field}" for t in b.tunables}, b.name)
     temps = []
     for s, e in reps:

@@ -53,8 +53,10 @@ def test_parameter_file_reads_back_to_the_same_values_sources_and_hash(tmp_path)
     nudged = {}
     for section, specs in schema().items():
         for key, spec in specs.items():
+            if spec.kind != "float":  # [tuning] ranges: optional keys, lists
+                continue
             v = base.values[section][key]
-            if spec.kind == "float" and v != 0.0:
+            if v != 0.0:
                 nudged[f"{section}.{key}"] = math.nextafter(v, 0.0)
     p = base.replace(nudged)
     assert p.sha256() != base.sha256()
@@ -216,7 +218,8 @@ def test_diff_torque_limit_changes_a_format_and_breaks(tmp_path, capsys):
     for limit in (1000.0, 3000.0, 10000.0):
         new_drop = tmp_path / f"limit{limit:g}"
         assert main(["generate", "--numeric", "fixed", "--controller", "asmc_dob", "--set",
-                     f"drive.torque_limit_nm={limit:g}", "--out", str(new_drop)]) == 0
+                     f"drive.torque_limit_nm={limit:g}", "--set",  # and its [tuning] range
+                     f"tuning.drive.torque_limit_nm=[2,{limit:g}]", "--out", str(new_drop)]) == 0
         new = next(f for f in _manifest(new_drop)["controllers"]["asmc_dob"]["outputs"]
                    if f["name"] == "torque")
         if new["frac_bits"] != old["frac_bits"]:

@@ -92,6 +92,20 @@ class Backend:
                 "status_never": {name: why for name, why in self.status_never},
                 "support_headers": [{"file": f, "what": w} for f, w in self.support_headers]}
 
+    def tuning_fields(self, params, name: str, evidence, ctx) -> list[dict[str, Any]]:
+        """The params fields of one controller for ``<c>_params_compute()``: name and SymPy
+        expression in the law's parameters and coefficients (an integer back end adds frac,
+        lo_raw and hi_raw); ``ctx``: the controller's render context."""
+        import sympy as sp
+
+        return [{"name": p["name"], "expr": sp.Symbol(p["name"], real=True)}
+                for p in ctx["params"]]
+
+    def tuning_limits(self) -> dict[str, str]:
+        """Literals of the type's range for ``<c>_params_compute()`` (a float type: max and
+        min_normal)."""
+        return {}
+
     def program(self, params, name: str, evidence):
         """The integer program of one controller (an integer back end)."""
         raise BackendError(f"--numeric {self.name}: no integer program")

@@ -126,7 +126,6 @@ class FloatBackend(Backend):
             system = system_for(params, name)
             values = param_values(name, params)
             ctx = controller_context(system, values, self, input_ranges(params))
-            ctx["tuning"] = self.tuning_context(params, name, system, ctx["params"])
             cases, skipped = golden_cases(params, name, self.unit_roundoff, evidence)
             table = vector_table([o["local"][2:] for o in ctx["outputs"]],
                                  [s["name"] for s in ctx["states"]], cases, self.vector_rtol)
@@ -165,20 +164,8 @@ class FloatBackend(Backend):
             ctrl_ctx.append(ctx)
         return ctrl_ctx, vectors
 
-    def tuning_context(self, params, name: str, system, fields) -> dict[str, Any]:
-        """``<c>_params_compute()``: every field from the tuned values, checked against the
-        type's range (``constant_problem``'s rule: finite, at most the largest value, zero or
-        at least the smallest normal)."""
-        import sympy as sp
-
-        from codegen.tuning import box, compute_context
-
-        ctx = compute_context(box(params, name, system), system,
-                              [{"name": f["name"], "expr": sp.Symbol(f["name"], real=True)}
-                               for f in fields], self.ctype)
-        ctx["max"] = repr(self.max_value)
-        ctx["min_normal"] = repr(self.min_normal)
-        return ctx
+    def tuning_limits(self) -> dict[str, str]:
+        return {"max": repr(self.max_value), "min_normal": repr(self.min_normal)}
 
     def drop_constants(self) -> dict[str, str]:
         return {"zero": self.literal(0.0), "one": self.literal(1.0), "big": self.literal(1e30),

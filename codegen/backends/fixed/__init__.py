@@ -102,7 +102,6 @@ class FixedBackend(Backend):
         from codegen.backends.fixed.program import check_increments
         from codegen.backends.fixed.sensors import sensor_helpers
         from codegen.derive_control import system_for
-        from codegen.tuning import box, compute_context
         from codegen.vectors import fixed_golden_cases, fixed_guard_cases
 
         ctrl_ctx, vectors = [], {}
@@ -114,11 +113,6 @@ class FixedBackend(Backend):
             except ValueError as exc:
                 raise BackendError(str(exc)) from None
             ctx = fixed_controller_context(prog, system.doc, system.method, system.sample_time_s)
-            b = box(params, name, system)
-            ctx["tuning"] = compute_context(
-                b, system, [{"name": p["name"], "expr": prog.param_exprs[p["name"]],
-                             "frac": p["frac"], "lo_raw": p["lo_raw"], "hi_raw": p["hi_raw"]}
-                            for p in prog.params], self.ctype)
             try:
                 ctx["sensors"] = [h.context() for h in sensor_helpers(params, ctx["inputs"])]
             except ValueError as exc:
@@ -143,6 +137,13 @@ class FixedBackend(Backend):
             }
             ctrl_ctx.append(ctx)
         return ctrl_ctx, vectors
+
+    def tuning_fields(self, params, name: str, evidence, ctx) -> list[dict[str, Any]]:
+        """Every params field with its expression, format and the raw range its format was
+        designed for (the box of commissioning ranges)."""
+        prog = self.program(params, name, evidence)
+        return [{"name": p["name"], "expr": prog.param_exprs[p["name"]], "frac": p["frac"],
+                 "lo_raw": p["lo_raw"], "hi_raw": p["hi_raw"]} for p in prog.params]
 
     def drop_constants(self) -> dict[str, str]:
         return {"zero": "0", "one": "1", "big": "0", "vector_rtol": "0 (bit for bit)"}
