@@ -36,7 +36,7 @@ from codegen.backends import Backend, BackendError, get_backend
 from codegen.backends.inputs import input_ranges
 from codegen.derive_plant import derive_plant
 from codegen.evidence import Evidence
-from codegen.params import Params
+from codegen.params import ConfigError, Params, check_tuning
 from codegen.params_toml import params_toml
 from codegen.status import header_context, manifest_bits, trip_context, trip_mask
 from codegen.templates_dir import templates_dir
@@ -51,6 +51,7 @@ PARAMETERS_FILE = "parameters.toml"  # the full resolved parameters, in every dr
 # build files of the drop (CMake; a Make fragment ends in .mk): the manifest's "build_files"
 BUILD_FILES = ("CMakeLists.txt",)
 EXAMPLE_SOURCES = ("example_integration.c",)
+PARAMS_SUFFIX = "_params.c"
 EXAMPLE_HEADERS = ("example_integration.h",)
 
 
@@ -153,6 +154,10 @@ def _controllers_context(params: Params, numeric: str, controllers: Sequence[str
     problems = checks.check(params, controllers, backend)  # parameters that cannot work
     if problems:
         raise GenerateError(checks.refusal(problems))
+    try:
+        check_tuning(params, controllers)  # every [tuning] range holds its nominal value
+    except ConfigError as exc:
+        raise GenerateError(str(exc)) from None
     try:
         ctrl_ctx, vectors = backend.controllers_context(params, controllers, evidence)
         for ctx in ctrl_ctx:
@@ -325,8 +330,11 @@ def _file_lists(names: Sequence[str]) -> dict[str, list[str]]:
     self-test sources, example sources and headers."""
     return {
         "sources": sorted(f for f in names if f.endswith(".c") and f not in EXAMPLE_SOURCES
-                          and f not in SELFTEST_SOURCES),
+                          and f not in SELFTEST_SOURCES and not f.endswith(PARAMS_SUFFIX)),
         "selftest_sources": list(SELFTEST_SOURCES),
+        # <c>_params_compute(): commissioning, double arithmetic (libgcc's soft float on a
+        # core without a double FPU), a library of its own
+        "params_sources": sorted(f for f in names if f.endswith(PARAMS_SUFFIX)),
         "example_sources": list(EXAMPLE_SOURCES),
         "headers": sorted(f for f in names if f.endswith(".h") and f not in EXAMPLE_HEADERS),
         "example_headers": list(EXAMPLE_HEADERS),

@@ -228,9 +228,7 @@ class Params:
             values[section][key] = _check_value(self.origin, dotted, schema()[section][key],
                                                 value)
             sources[section][key] = "derived"
-        # a derived copy (a perturbation, a study's sample) may leave the declared
-        # commissioning ranges: the box of the format design then holds its value too
-        _check_cross(self.origin, values, tuning=False)
+        _check_cross(self.origin, values)
         return Params(values, sources, self.origin)
 
     def canonical_json(self) -> str:
@@ -310,23 +308,30 @@ def _check_range(origin: str, dotted: str, value: Any) -> list[float]:
     return [lo, hi]
 
 
-def _check_tuning(origin: str, values: Mapping[str, Mapping[str, Any]]) -> None:
-    """Every declared range holds its parameter's nominal value."""
-    for dotted, (lo, hi) in values.get(TUNING, {}).items():
+def check_tuning(params: "Params", names: Iterable[str]) -> None:
+    """Every [tuning] range of the controllers ``names`` (their own keys and the shared
+    ones) holds its parameter's nominal value, a ConfigError naming the one that does not.
+    Checked where a drop is made (after the rules of ``codegen.checks``, whose fixes are
+    more use than this), not on loading: ``simulate`` has no use for the ranges. A value the
+    tool derived itself (``Params.replace``: a perturbation, a study's sample) is exempt:
+    the box of the format design is widened to hold it."""
+    wanted = set(names)
+    for dotted, (lo, hi) in tuning_ranges(params).items():
         section, key = dotted.split(".")
-        nominal = values[section][key]
-        if not lo <= nominal <= hi:
-            raise ConfigError(
-                f"{origin}: key '{TUNING}.{dotted}' = [{lo:g}, {hi:g}]: expected a range "
-                f"that holds the nominal value {dotted} = {nominal:g}")
+        if section not in wanted and dotted not in SHARED_TUNABLE:
+            continue
+        nominal = params.values[section][key]
+        if params.sources[section][key] == "derived" or lo <= nominal <= hi:
+            continue
+        source = params.sources[TUNING][dotted]
+        origin = source if source.startswith("--set") else params.origin
+        raise ConfigError(
+            f"{origin}: key '{TUNING}.{dotted}' = [{lo:g}, {hi:g}]: expected a range that "
+            f"holds the nominal value {dotted} = {nominal:g} ({params.sources[section][key]})")
 
 
-def _check_cross(origin: str, values: Mapping[str, Mapping[str, Any]],
-                 tuning: bool = True) -> None:
-    """Rules that tie two keys together (a controller's own: Controller.check); ``tuning``:
-    also that every [tuning] range holds its nominal value."""
-    if tuning:
-        _check_tuning(origin, values)
+def _check_cross(origin: str, values: Mapping[str, Mapping[str, Any]]) -> None:
+    """Rules that tie two keys together (a controller's own: Controller.check)."""
     for c in controllers.all_controllers():
         if c.name in values:
             broken = c.check(values[c.name])

@@ -88,7 +88,7 @@ def build(drop: Path | str, cache: Path | None = None, with_selftest: bool = Tru
         ffi = cffi.FFI()
         ffi.cdef(cdef_from_manifest(man))
         headers = "".join(f'#include "{h}"\n' for h in man["headers"] if not h.endswith("_vectors.h"))
-        sources = [str(drop / s) for s in man["sources"]]
+        sources = [str(drop / s) for s in man["sources"] + man.get("params_sources", [])]
         if with_selftest:
             sources += [str(drop / s) for s in man["selftest_sources"]]
         ffi.set_source(modname, headers, sources=sources, include_dirs=[str(drop)],

@@ -181,7 +181,8 @@ def test_a_parameter_below_float32s_range_refused_for_float32_not_float64(tmp_pa
     assert_refused(rc, err, tmp_path, "asmc_dob: parameter adapt_rate = 1e-40 underflows float32",
                    "raise asmc_dob.adapt_rate above 1.18e-38", "use --numeric float64")
     rc, _, err = run(capsys, "generate", "--controller", "asmc_dob", "--numeric", "float64",
-                     "--set", "asmc_dob.adapt_rate=1e-40", "--out", str(tmp_path / "drop"))
+                     "--set", "asmc_dob.adapt_rate=1e-40", "--set",  # its commissioning range
+                     "tuning.asmc_dob.adapt_rate=[1e-40,10]", "--out", str(tmp_path / "drop"))
     assert rc == 0, err
     assert (tmp_path / "drop" / "asmc_dob.c").exists()
 

@@ -93,24 +93,32 @@ def test_tuning_section_overrides_and_round_trip(tmp_path):
     assert back.sha256() == p.sha256() and params_toml(back) == text
 
 
-@pytest.mark.parametrize("override, words", [
+@pytest.mark.parametrize("override, words, at_load", [
     ("tuning.asmc_dob.observer_gain_rad_s=[200,3000]", ("tuning.asmc_dob.observer_gain_rad_s",
-                                                        "[200, 3000]", "nominal", "100")),
-    ("tuning.asmc_dob.observer_gain_rad_s=[3000,200]", ("lo <= hi",)),
-    ("tuning.asmc_dob.observer_gain_rad_s=5", ("expected [lo, hi]",)),
-    ("tuning.asmc_dob.observer_gain_rad_s=[-1,200]", ("> 0",)),
-    ("tuning.asmc_dob.nothing=[1,2]", ("unknown key 'tuning.asmc_dob.nothing'",)),
+                                                        "[200, 3000]", "nominal", "100"), False),
+    ("tuning.asmc_dob.observer_gain_rad_s=[3000,200]", ("lo <= hi",), True),
+    ("tuning.asmc_dob.observer_gain_rad_s=5", ("expected [lo, hi]",), True),
+    ("tuning.asmc_dob.observer_gain_rad_s=[-1,200]", ("> 0",), True),
+    ("tuning.asmc_dob.nothing=[1,2]", ("unknown key 'tuning.asmc_dob.nothing'",), True),
     ("asmc_dob.observer_gain_rad_s=1500", ("tuning.asmc_dob.observer_gain_rad_s",
-                                           "[50, 1000]")),
+                                           "[50, 1000]", "1500"), False),
 ])
-def test_bad_tuning_is_one_line_exit_2(tmp_path, capsys, override, words):
-    with pytest.raises(ConfigError) as exc:
-        load_params(overrides=[override])
-    for w in words:
-        assert w in str(exc.value)
-    assert main(["generate", "--set", override, "--out", str(tmp_path / "d")]) == 2
+def test_bad_tuning_is_one_line_exit_2(tmp_path, capsys, override, words, at_load):
+    """A malformed range is refused on loading; a nominal value outside its range where a
+    drop is made (after the checks of codegen.checks, whose fixes say more)."""
+    if at_load:
+        with pytest.raises(ConfigError) as exc:
+            load_params(overrides=[override])
+        for w in words:
+            assert w in str(exc.value)
+    else:
+        load_params(overrides=[override])  # simulate has no use for the ranges
+    assert main(["generate", "--controller", "asmc_dob", "--set", override,
+                 "--out", str(tmp_path / "d")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and not (tmp_path / "d").exists()
+    for w in words:
+        assert w in err
 
 
 # -- no constant derived from a parameter outside the params struct ------------------------

@@ -15,12 +15,16 @@
 #
 # Targets (the names stay the same for every drop, whatever its numeric type):
 #
-#   asmcgen_drop      static library of the controller sources (pid.c, pid_params.c, pid_ff.c, pid_ff_params.c, smc.c, smc_params.c, asmc_dob.c, asmc_dob_params.c).
+#   asmcgen_drop      static library of the controller sources (pid.c, pid_ff.c, smc.c, asmc_dob.c).
 #                     PUBLIC: the drop folder as include directory.
 #                     INTERFACE: the linker's --gc-sections.
 #                     PRIVATE: -ffunction-sections -fdata-sections; C99.
 #   asmcgen_selftest  static library of asmcgen_selftest.c (asmcgen_selftest(), <name>_selftest());
 #                     links asmcgen_drop; its golden vectors are const data (flash).
+#   asmcgen_params    static library of pid_params.c, pid_ff_params.c, smc_params.c, asmc_dob_params.c (<name>_params_compute():
+#                     retuning at commissioning, README.md); links asmcgen_drop. It computes
+#                     in double: on a core without a double-precision FPU it calls libgcc's
+#                     software floating point (a -nostdlib link needs -lgcc); the step never.
 #
 # The flags and why:
 #   -ffunction-sections -fdata-sections   PRIVATE: one section per function and object ...
@@ -40,13 +44,9 @@ set(_asmcgen_gnu_like "$<C_COMPILER_ID:GNU,Clang,AppleClang>")
 
 add_library(asmcgen_drop STATIC
     ${CMAKE_CURRENT_SOURCE_DIR}/pid.c
-    ${CMAKE_CURRENT_SOURCE_DIR}/pid_params.c
     ${CMAKE_CURRENT_SOURCE_DIR}/pid_ff.c
-    ${CMAKE_CURRENT_SOURCE_DIR}/pid_ff_params.c
     ${CMAKE_CURRENT_SOURCE_DIR}/smc.c
-    ${CMAKE_CURRENT_SOURCE_DIR}/smc_params.c
     ${CMAKE_CURRENT_SOURCE_DIR}/asmc_dob.c
-    ${CMAKE_CURRENT_SOURCE_DIR}/asmc_dob_params.c
 )
 target_include_directories(asmcgen_drop PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 set_target_properties(asmcgen_drop PROPERTIES C_STANDARD 99 C_STANDARD_REQUIRED ON
@@ -55,6 +55,18 @@ target_compile_options(asmcgen_drop
     PRIVATE "$<${_asmcgen_gnu_like}:-ffunction-sections;-fdata-sections>")
 target_link_options(asmcgen_drop
     INTERFACE $<$<AND:${_asmcgen_gnu_like},$<NOT:$<PLATFORM_ID:Darwin>>>:LINKER:--gc-sections>)
+
+add_library(asmcgen_params STATIC
+    ${CMAKE_CURRENT_SOURCE_DIR}/pid_params.c
+    ${CMAKE_CURRENT_SOURCE_DIR}/pid_ff_params.c
+    ${CMAKE_CURRENT_SOURCE_DIR}/smc_params.c
+    ${CMAKE_CURRENT_SOURCE_DIR}/asmc_dob_params.c
+)
+target_link_libraries(asmcgen_params PUBLIC asmcgen_drop)
+set_target_properties(asmcgen_params PROPERTIES C_STANDARD 99 C_STANDARD_REQUIRED ON
+                      C_EXTENSIONS OFF)
+target_compile_options(asmcgen_params
+    PRIVATE "$<${_asmcgen_gnu_like}:-ffunction-sections;-fdata-sections>")
 
 add_library(asmcgen_selftest STATIC ${CMAKE_CURRENT_SOURCE_DIR}/asmcgen_selftest.c)
 target_link_libraries(asmcgen_selftest PUBLIC asmcgen_drop)

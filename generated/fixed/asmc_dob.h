@@ -139,7 +139,7 @@ typedef struct {
     int32_t c7_m1; /**< [Q-6.37] c7_m1 = -1.9411803e-06, quantisation error 1.5e-12 */
     int32_t c8; /**< [Q-14.45] c8 = 4.85295074e-07, quantisation error 1.3e-14 */
     int32_t c9; /**< [Q-9.40] c9 = 0.000999707852, quantisation error 5e-14 */
-    int32_t c11_m1; /**< [Q-5.36] c11_m1 = -0.000584295269, quantisation error 7.3e-12 */
+    int32_t c11_m1; /**< [Q-5.36] c11_m1 = -0.000584295269, quantisation error 2.2e-12 */
     int32_t c12; /**< [Q-10.41] c12 = 0.000970590148, quantisation error 4.4e-14 */
     int32_t c14; /**< [Q-9.40] c14 = 1.52459944e-05, quantisation error 1e-13 */
     int32_t neg_c13; /**< [Q-2.33] -c13 = -0.00388236059, quantisation error 5.3e-11 */

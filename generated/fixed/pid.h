@@ -122,7 +122,7 @@ typedef struct {
     int32_t c2; /**< [Q-14.45] c2 = 4.85295074e-07, quantisation error 1.3e-14 */
     int32_t c3; /**< [Q-9.40] c3 = 0.000999707852, quantisation error 5e-14 */
     int32_t c4; /**< [Q-14.45] c4 = 7.6229972e-09, quantisation error 1.1e-14 */
-    int32_t c5_m1; /**< [Q-5.36] c5_m1 = -0.000584295269, quantisation error 7.3e-12 */
+    int32_t c5_m1; /**< [Q-5.36] c5_m1 = -0.000584295269, quantisation error 2.2e-12 */
     int32_t c6; /**< [Q-10.41] c6 = 0.000970590148, quantisation error 4.4e-14 */
     int32_t c8; /**< [Q-9.40] c8 = 1.52459944e-05, quantisation error 1e-13 */
     int32_t neg_c7; /**< [Q-2.33] -c7 = -0.00388236059, quantisation error 5.3e-11 */

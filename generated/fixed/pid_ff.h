@@ -124,7 +124,7 @@ typedef struct {
     int32_t c3; /**< [Q-14.45] c3 = 4.85295074e-07, quantisation error 1.3e-14 */
     int32_t c4; /**< [Q-9.40] c4 = 0.000999707852, quantisation error 5e-14 */
     int32_t c5; /**< [Q-14.45] c5 = 7.6229972e-09, quantisation error 1.1e-14 */
-    int32_t c6_m1; /**< [Q-5.36] c6_m1 = -0.000584295269, quantisation error 7.3e-12 */
+    int32_t c6_m1; /**< [Q-5.36] c6_m1 = -0.000584295269, quantisation error 2.2e-12 */
     int32_t c7; /**< [Q-10.41] c7 = 0.000970590148, quantisation error 4.4e-14 */
     int32_t c9; /**< [Q-9.40] c9 = 1.52459944e-05, quantisation error 1e-13 */
     int32_t neg_c8; /**< [Q-2.33] -c8 = -0.00388236059, quantisation error 5.3e-11 */

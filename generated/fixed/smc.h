@@ -131,7 +131,7 @@ typedef struct {
     int32_t c7; /**< [Q-14.45] c7 = 4.85295074e-07, quantisation error 1.3e-14 */
     int32_t c8; /**< [Q-9.40] c8 = 0.000999707852, quantisation error 5e-14 */
     int32_t c9; /**< [Q-14.45] c9 = 7.6229972e-09, quantisation error 1.1e-14 */
-    int32_t c10_m1; /**< [Q-5.36] c10_m1 = -0.000584295269, quantisation error 7.3e-12 */
+    int32_t c10_m1; /**< [Q-5.36] c10_m1 = -0.000584295269, quantisation error 2.2e-12 */
     int32_t c11; /**< [Q-10.41] c11 = 0.000970590148, quantisation error 4.4e-14 */
     int32_t c13; /**< [Q-9.40] c13 = 1.52459944e-05, quantisation error 1e-13 */
     int32_t neg_c12; /**< [Q-2.33] -c12 = -0.00388236059, quantisation error 5.3e-11 */

@@ -15,9 +15,12 @@
 ASMCGEN_DIR ?= $(patsubst %/,%,$(dir $(lastword $(MAKEFILE_LIST))))
 
 # the controller library, the optional self-test (golden vectors), the example
-ASMCGEN_SOURCES := $(addprefix $(ASMCGEN_DIR)/,asmc_dob.c asmc_dob_params.c pid.c pid_ff.c pid_ff_params.c pid_params.c smc.c smc_params.c)
+ASMCGEN_SOURCES := $(addprefix $(ASMCGEN_DIR)/,asmc_dob.c pid.c pid_ff.c smc.c)
 ASMCGEN_SELFTEST_SOURCES := $(addprefix $(ASMCGEN_DIR)/,asmcgen_selftest.c)
 ASMCGEN_EXAMPLE_SOURCES := $(addprefix $(ASMCGEN_DIR)/,example_integration.c)
+# <name>_params_compute() (retuning at commissioning): double arithmetic, so on a core without
+# a double-precision FPU it needs libgcc's software floating point (link with -lgcc)
+ASMCGEN_PARAMS_SOURCES := $(addprefix $(ASMCGEN_DIR)/,asmc_dob_params.c pid_ff_params.c pid_params.c smc_params.c)
 ASMCGEN_HEADERS := $(wildcard $(ASMCGEN_DIR)/*.h)
 ASMCGEN_INCLUDES := -I$(ASMCGEN_DIR)
 
@@ -36,14 +39,16 @@ ASMCGEN_LDFLAGS := -Wl,--gc-sections
 # the warning set the drop is verified clean with (optional)
 ASMCGEN_WARNINGS := -std=c99 -Wall -Wextra -Wpedantic -Wconversion -Wshadow -Wdouble-promotion -Werror
 
-# Optional: static libraries of the controllers and of the self-test, objects in
-# $(ASMCGEN_BUILD). Link $(ASMCGEN_LIB) (and $(ASMCGEN_SELFTEST_LIB) if the self-test is
-# called) after the project's objects.
+# Optional: static libraries of the controllers, of the self-test and of params_compute,
+# objects in $(ASMCGEN_BUILD). Link $(ASMCGEN_LIB) (and $(ASMCGEN_SELFTEST_LIB) if the
+# self-test is called, $(ASMCGEN_PARAMS_LIB) if params_compute is) after the project's objects.
 ASMCGEN_BUILD ?= build/asmcgen
 ASMCGEN_OBJECTS := $(patsubst $(ASMCGEN_DIR)/%.c,$(ASMCGEN_BUILD)/%.o,$(ASMCGEN_SOURCES))
 ASMCGEN_SELFTEST_OBJECTS := $(patsubst $(ASMCGEN_DIR)/%.c,$(ASMCGEN_BUILD)/%.o,$(ASMCGEN_SELFTEST_SOURCES))
+ASMCGEN_PARAMS_OBJECTS := $(patsubst $(ASMCGEN_DIR)/%.c,$(ASMCGEN_BUILD)/%.o,$(ASMCGEN_PARAMS_SOURCES))
 ASMCGEN_LIB := $(ASMCGEN_BUILD)/libasmcgen.a
 ASMCGEN_SELFTEST_LIB := $(ASMCGEN_BUILD)/libasmcgen_selftest.a
+ASMCGEN_PARAMS_LIB := $(ASMCGEN_BUILD)/libasmcgen_params.a
 
 $(ASMCGEN_BUILD)/%.o: $(ASMCGEN_DIR)/%.c $(ASMCGEN_HEADERS)
 	@mkdir -p $(@D)
@@ -53,4 +58,7 @@ $(ASMCGEN_LIB): $(ASMCGEN_OBJECTS)
 	$(AR) rcs $@ $^
 
 $(ASMCGEN_SELFTEST_LIB): $(ASMCGEN_SELFTEST_OBJECTS)
+	$(AR) rcs $@ $^
+
+$(ASMCGEN_PARAMS_LIB): $(ASMCGEN_PARAMS_OBJECTS)
 	$(AR) rcs $@ $^

@@ -131,7 +131,8 @@ class Lowering:
         nc = self.n(c)
         if not nc.name or self.span is None:
             return nc.iv
-        return self.span(self.exprs[nc.name]).hull(nc.iv)
+        span = self.span(self.exprs[nc.name])
+        return nc.iv if span.lo == span.hi else span.hull(nc.iv)  # a point: nothing tuned
 
     def coef_mag(self, c: str) -> float:
         return self.coef_span(c).mag
