@@ -36,7 +36,7 @@ from codegen.backends import Backend, BackendError, get_backend
 from codegen.backends.inputs import input_ranges
 from codegen.derive_plant import derive_plant
 from codegen.evidence import Evidence
-from codegen.params import Params
+from codegen.params import ConfigError, Params, check_tuning
 from codegen.params_toml import params_toml
 from codegen.status import header_context, manifest_bits, trip_context, trip_mask
 from codegen.templates_dir import templates_dir
@@ -51,6 +51,7 @@ PARAMETERS_FILE = "parameters.toml"  # the full resolved parameters, in every dr
 # build files of the drop (CMake; a Make fragment ends in .mk): the manifest's "build_files"
 BUILD_FILES = ("CMakeLists.txt",)
 EXAMPLE_SOURCES = ("example_integration.c",)
+PARAMS_SUFFIX = "_params.c"
 EXAMPLE_HEADERS = ("example_integration.h",)
 
 
@@ -177,10 +178,31 @@ def _controllers_context(params: Params, numeric: str, controllers: Sequence[str
     if problems:
         raise GenerateError(checks.refusal(problems))
     try:
+        check_tuning(params, controllers)  # every [tuning] range holds its nominal value
+    except ConfigError as exc:
+        raise GenerateError(str(exc)) from None
+    try:
         ctrl_ctx, vectors = backend.controllers_context(params, controllers, evidence)
+        for ctx in ctrl_ctx:
+            ctx["tuning"] = _tuning_context(params, backend, ctx, evidence)
     except BackendError as exc:
         raise GenerateError(str(exc)) from None
     return _finish_context(params, backend, controllers, ctrl_ctx, vectors)
+
+
+def _tuning_context(params: Params, backend: Backend, ctx: dict[str, Any],
+                    evidence: Evidence) -> dict[str, Any]:
+    """``<c>_params_compute()`` of one controller (``codegen.tuning``), with the checks of
+    ``codegen.checks`` that a tuned value can break."""
+    from codegen.derive_control import system_for
+    from codegen.tuning import box, compute_context
+
+    name = ctx["name"]
+    system = system_for(params, name)
+    out = compute_context(box(params, name, system), system,
+                          backend.tuning_fields(params, name, evidence, ctx), backend.ctype,
+                          get_backend("float64"), checks.block_limits(system))
+    return {**out, **backend.tuning_limits()}
 
 
 def _finish_context(params: Params, backend: Backend, controllers: Sequence[str],
@@ -280,6 +302,7 @@ def manifest(ctx: dict[str, Any], files: Sequence[str]) -> dict[str, Any]:
             "state_type": f"{n}_state_t", "params_type": f"{n}_params_t",
             "input_type": f"{n}_input_t", "output_type": f"{n}_output_t",
             "header": f"{n}.h", "source": f"{n}.c",
+            "tuning": _tuning_manifest(n, c["tuning"]),
             "discretisation": c["method"],
             "inputs": [field(f, range=ranges[f["name"]]) for f in c["inputs"]],
             "outputs": [field(f) for f in c["outputs"]] + [status],
@@ -317,13 +340,27 @@ def manifest(ctx: dict[str, Any], files: Sequence[str]) -> dict[str, Any]:
     }
 
 
+def _tuning_manifest(n: str, t: dict[str, Any]) -> dict[str, Any]:
+    """``<c>_params_compute()``: its files, types, the tuned fields with their ranges and the
+    error codes."""
+    return {"compute": f"{n}_params_compute", "header": f"{n}_params.h",
+            "source": f"{n}_params.c", "type": f"{n}_tuning_t",
+            "default": f"{n}_tuning_default", "status_type": f"{n}_tune_status_t",
+            "fields": [{"name": f["field"], "key": f["key"], "ctype": "double",
+                        "range": f["range"], "value": f["value"]} for f in t["tunables"]],
+            "codes": {e["name"]: e["value"] for e in t["codes"]}}
+
+
 def _file_lists(names: Sequence[str]) -> dict[str, list[str]]:
     """The drop's files by role (manifest and Make fragment): library sources and headers,
     self-test sources, example sources and headers."""
     return {
         "sources": sorted(f for f in names if f.endswith(".c") and f not in EXAMPLE_SOURCES
-                          and f not in SELFTEST_SOURCES),
+                          and f not in SELFTEST_SOURCES and not f.endswith(PARAMS_SUFFIX)),
         "selftest_sources": list(SELFTEST_SOURCES),
+        # <c>_params_compute(): commissioning, double arithmetic (libgcc's soft float on a
+        # core without a double FPU), a library of its own
+        "params_sources": sorted(f for f in names if f.endswith(PARAMS_SUFFIX)),
         "example_sources": list(EXAMPLE_SOURCES),
         "headers": sorted(f for f in names if f.endswith(".h") and f not in EXAMPLE_HEADERS),
         "example_headers": list(EXAMPLE_HEADERS),

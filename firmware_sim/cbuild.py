@@ -54,6 +54,15 @@ def cdef_from_manifest(man: Mapping[str, Any]) -> str:
         lines.append(f"void {c['step']}({c['state_type']} *st, const {c['input_type']} *in, "
                      f"{c['output_type']} *out);\n")
         lines.append(f"int32_t {c['selftest']}({ct} *max_dev);\n")
+        t = c.get("tuning")
+        if t is not None:  # <c>_params_compute() and its types
+            fields = t["fields"] or [{"name": "unused", "ctype": "double"}]
+            codes = ", ".join(f"{name.upper()}_TUNE_{k.upper()} = {v}" for k, v in t["codes"].items())
+            lines.append(f"typedef enum {{ {codes} }} {t['status_type']};\n")
+            lines.append(struct(fields, t["type"]))
+            lines.append(f"extern const {t['type']} {t['default']};\n")
+            lines.append(f"{t['status_type']} {t['compute']}(const {t['type']} *t, "
+                         f"{c['params_type']} *out);\n")
     ct = next(iter(man["controllers"].values()))["inputs"][0]["ctype"]
     lines.append(f"int32_t asmcgen_selftest({ct} *max_dev);\n")
     if "schedule" in man:
@@ -80,7 +89,7 @@ def build(drop: Path | str, cache: Path | None = None, with_selftest: bool = Tru
         ffi = cffi.FFI()
         ffi.cdef(cdef_from_manifest(man))
         headers = "".join(f'#include "{h}"\n' for h in man["headers"] if not h.endswith("_vectors.h"))
-        sources = [str(drop / s) for s in man["sources"]]
+        sources = [str(drop / s) for s in man["sources"] + man.get("params_sources", [])]
         if with_selftest:
             sources += [str(drop / s) for s in man["selftest_sources"]]
         ffi.set_source(modname, headers, sources=sources, include_dirs=[str(drop)],

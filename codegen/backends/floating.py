@@ -26,6 +26,8 @@ TEMPLATES = (
     ("status.h.j2", "asmcgen_status.h", "drop"),
     ("controller.h.j2", "{name}.h", "controller"),
     ("controller.c.j2", "{name}.c", "controller"),
+    ("params.h.j2", "{name}_params.h", "controller"),
+    ("params.c.j2", "{name}_params.c", "controller"),
     ("vectors.h.j2", "{name}_vectors.h", "controller"),
     ("selftest.h.j2", "asmcgen_selftest.h", "drop"),
     ("selftest.c.j2", "asmcgen_selftest.c", "drop"),
@@ -168,6 +170,9 @@ class FloatBackend(Backend):
             }
             ctrl_ctx.append(ctx)
         return ctrl_ctx, vectors
+
+    def tuning_limits(self) -> dict[str, str]:
+        return {"max": repr(self.max_value), "min_normal": repr(self.min_normal)}
 
     def drop_constants(self) -> dict[str, str]:
         return {"zero": self.literal(0.0), "one": self.literal(1.0), "big": self.literal(1e30),

@@ -1,5 +1,5 @@
 # asmcgen 0.1.0: Make fragment of this drop (float32). GENERATED -- DO NOT EDIT.
-# Inputs sha256 b6d2b4e9d7d943a28649082474233e2bc984e069611148a98467c5e9492f2988.
+# Inputs sha256 d12ef093f2517dede205bfe3f9d416a42d78ebbbd0927258c9d44ef23d5efa15.
 # Regenerate with: asmcgen generate --numeric float32 --controller all --cost generated/COST.md --config parameters.toml
 #
 # Use from the project's Makefile (GNU make):
@@ -18,6 +18,9 @@ ASMCGEN_DIR ?= $(patsubst %/,%,$(dir $(lastword $(MAKEFILE_LIST))))
 ASMCGEN_SOURCES := $(addprefix $(ASMCGEN_DIR)/,asmc_dob.c pid.c pid_ff.c smc.c)
 ASMCGEN_SELFTEST_SOURCES := $(addprefix $(ASMCGEN_DIR)/,asmcgen_selftest.c)
 ASMCGEN_EXAMPLE_SOURCES := $(addprefix $(ASMCGEN_DIR)/,example_integration.c)
+# <name>_params_compute() (retuning at commissioning): double arithmetic, so on a core without
+# a double-precision FPU it needs libgcc's software floating point (link with -lgcc)
+ASMCGEN_PARAMS_SOURCES := $(addprefix $(ASMCGEN_DIR)/,asmc_dob_params.c pid_ff_params.c pid_params.c smc_params.c)
 ASMCGEN_HEADERS := $(wildcard $(ASMCGEN_DIR)/*.h)
 ASMCGEN_INCLUDES := -I$(ASMCGEN_DIR)
 
@@ -36,14 +39,16 @@ ASMCGEN_LDFLAGS := -Wl,--gc-sections
 # the warning set the drop is verified clean with (optional)
 ASMCGEN_WARNINGS := -std=c99 -Wall -Wextra -Wpedantic -Wconversion -Wshadow -Wdouble-promotion -Werror
 
-# Optional: static libraries of the controllers and of the self-test, objects in
-# $(ASMCGEN_BUILD). Link $(ASMCGEN_LIB) (and $(ASMCGEN_SELFTEST_LIB) if the self-test is
-# called) after the project's objects.
+# Optional: static libraries of the controllers, of the self-test and of params_compute,
+# objects in $(ASMCGEN_BUILD). Link $(ASMCGEN_LIB) (and $(ASMCGEN_SELFTEST_LIB) if the
+# self-test is called, $(ASMCGEN_PARAMS_LIB) if params_compute is) after the project's objects.
 ASMCGEN_BUILD ?= build/asmcgen
 ASMCGEN_OBJECTS := $(patsubst $(ASMCGEN_DIR)/%.c,$(ASMCGEN_BUILD)/%.o,$(ASMCGEN_SOURCES))
 ASMCGEN_SELFTEST_OBJECTS := $(patsubst $(ASMCGEN_DIR)/%.c,$(ASMCGEN_BUILD)/%.o,$(ASMCGEN_SELFTEST_SOURCES))
+ASMCGEN_PARAMS_OBJECTS := $(patsubst $(ASMCGEN_DIR)/%.c,$(ASMCGEN_BUILD)/%.o,$(ASMCGEN_PARAMS_SOURCES))
 ASMCGEN_LIB := $(ASMCGEN_BUILD)/libasmcgen.a
 ASMCGEN_SELFTEST_LIB := $(ASMCGEN_BUILD)/libasmcgen_selftest.a
+ASMCGEN_PARAMS_LIB := $(ASMCGEN_BUILD)/libasmcgen_params.a
 
 $(ASMCGEN_BUILD)/%.o: $(ASMCGEN_DIR)/%.c $(ASMCGEN_HEADERS)
 	@mkdir -p $(@D)
@@ -53,4 +58,7 @@ $(ASMCGEN_LIB): $(ASMCGEN_OBJECTS)
 	$(AR) rcs $@ $^
 
 $(ASMCGEN_SELFTEST_LIB): $(ASMCGEN_SELFTEST_OBJECTS)
+	$(AR) rcs $@ $^
+
+$(ASMCGEN_PARAMS_LIB): $(ASMCGEN_PARAMS_OBJECTS)
 	$(AR) rcs $@ $^

@@ -33,6 +33,8 @@ TEMPLATES = (
     ("fixed.h.j2", "asmcgen_fixed.h", "drop"),
     ("fixed_controller.h.j2", "{name}.h", "controller"),
     ("fixed_controller.c.j2", "{name}.c", "controller"),
+    ("params.h.j2", "{name}_params.h", "controller"),
+    ("params.c.j2", "{name}_params.c", "controller"),
     ("fixed_vectors.h.j2", "{name}_vectors.h", "controller"),
     ("selftest.h.j2", "asmcgen_selftest.h", "drop"),
     ("fixed_selftest.c.j2", "asmcgen_selftest.c", "drop"),
@@ -136,6 +138,13 @@ class FixedBackend(Backend):
             }
             ctrl_ctx.append(ctx)
         return ctrl_ctx, vectors
+
+    def tuning_fields(self, params, name: str, evidence, ctx) -> list[dict[str, Any]]:
+        """Every params field with its expression, format and the raw range its format was
+        designed for (the box of commissioning ranges)."""
+        prog = self.program(params, name, evidence)
+        return [{"name": p["name"], "expr": prog.param_exprs[p["name"]], "frac": p["frac"],
+                 "lo_raw": p["lo_raw"], "hi_raw": p["hi_raw"]} for p in prog.params]
 
     def drop_constants(self) -> dict[str, str]:
         return {"zero": "0", "one": "1", "big": "0", "vector_rtol": "0 (bit for bit)"}

@@ -82,6 +82,9 @@ class FixedProgram:
     reset_state: dict[str, str]
     explain: list[dict[str, Any]] = field(default_factory=list)
     coef_bits: int = 32  # significant bits of a product coefficient (fixed.coefficient_bits)
+    # params field -> its SymPy expression in the law's parameters and hoisted coefficients
+    # (what <c>_params_compute() evaluates)
+    param_exprs: dict[str, Any] = field(default_factory=dict)
 
     def node(self, nid: str) -> Node:
         return self._index[nid]

@@ -30,23 +30,30 @@ def _copied_input(expr: sp.Basic | None, state: str, input_frac: Mapping[str, in
 def build_program(system: DiscreteSystem, values: Mapping[str, float],
                   input_ranges: Mapping[str, Interval],
                   envelope: Mapping[str, Interval] | Callable[[], Mapping[str, Interval]] | None,
-                  margin: float, coef_bits: int = 32) -> FixedProgram:
+                  margin: float, coef_bits: int = 32,
+                  span: Callable[[sp.Expr], Interval] | None = None,
+                  ranges: Mapping[str, tuple[Interval, str]] | None = None) -> FixedProgram:
     """The program of ``system`` at the parameter ``values``. ``envelope``: the simulated
     envelope (or a function giving it) for a state the range analysis cannot bound from the
     law's structure (``ranges.state_ranges``); None: such a state is an error. ``coef_bits``:
-    the significant bits of a product coefficient (32, or 16 for two MULS on Thumb-1)."""
+    the significant bits of a product coefficient (32, or 16 for two MULS on Thumb-1).
+    ``span``: the range of a parameter expression over the box of commissioning ranges
+    (None: every parameter at its value); ``ranges``: the states' ranges over that box
+    (None: ``state_ranges`` at the values)."""
     coeffs = system.coefficient_values(values)
     known = {**values, **coeffs}
-    ranges = state_ranges(system, values, input_ranges, envelope)
+    if ranges is None:
+        ranges = state_ranges(system, values, input_ranges, envelope)
     used: set[str] = set()
     for _, e in (*system.step, *system.reset):
         used |= {s.name for s in e.free_symbols}
 
     pvalues = {name: v for name, v in known.items() if name in used}
     shared: dict[tuple, Node] = {}
+    exprs: dict[str, sp.Expr] = {}
 
     def start(prefix: str) -> Lowering:
-        return Lowering(pvalues, margin, prefix, shared, coef_bits)
+        return Lowering(pvalues, margin, prefix, shared, exprs, span, coef_bits)
 
     inputs = []
     for s in system.inputs:
@@ -132,15 +139,20 @@ def build_program(system: DiscreteSystem, values: Mapping[str, float],
     for name, *_ in in_use:
         count[name] = count.get(name, 0) + 1
     rename, params = {}, []
+    param_exprs: dict[str, sp.Expr] = {}  # field -> its expression in the law's parameters
     for key in in_use:
         name, frac = key[:2]
         node = shared[key]
         fname = name if count[name] == 1 else f"{name}_q{frac}" + ("_16" if node.coef16 else "")
         rename[node.id] = f"p->{fname}"
+        expr = exprs[name]
         params.append({"name": fname, "frac": frac, "raw": node.raw,
                        "param": f"-{name[4:]}" if name.startswith("neg_") else name,
-                       "value": node.iv.lo, "error": node.err,
-                       "bits": 16 if node.coef16 else 32})
+                       "value": float(expr.xreplace({sp.Symbol(k, real=True): v
+                                                     for k, v in known.items()})),
+                       "error": node.err, "range": node.iv, "lo_raw": node.rlo,
+                       "hi_raw": node.rhi, "bits": 16 if node.coef16 else 32})
+        param_exprs[fname] = expr
     step_live = renamed(step_live, rename)
     reset_live = renamed(reset_live, rename)
     r = lambda nid: rename.get(nid, nid)  # noqa: E731
@@ -149,7 +161,8 @@ def build_program(system: DiscreteSystem, values: Mapping[str, float],
     next_state = {k: r(v) for k, v in next_state.items()}
     reset_state = {k: r(v) for k, v in reset_state.items()}
     prog = FixedProgram(system.name, margin, inputs, states, params, step_live, reset_live,
-                        [], flags, next_state, reset_state, coef_bits=coef_bits)
+                        [], flags, next_state, reset_state, coef_bits=coef_bits,
+                        param_exprs=param_exprs)
     prog.index()
     for o in outputs:
         node = prog.node(o["node"])

@@ -275,22 +275,25 @@ def _linear_block(system: DiscreteSystem, members: list[str], env: Mapping[str, 
 
 def state_ranges(system: DiscreteSystem, values: Mapping[str, float],
                  input_ranges: Mapping[str, Interval],
-                 envelope: Mapping[str, Interval] | Callable[[], Mapping[str, Interval]] | None = None
-                 ) -> dict[str, tuple[Interval, str]]:
+                 envelope: Mapping[str, Interval] | Callable[[], Mapping[str, Interval]] | None = None,
+                 spans: Mapping[str, Interval] | None = None) -> dict[str, tuple[Interval, str]]:
     """Range and its source ("clamp", "bounded-input bound", "integration band (...)") per
     state. ``envelope`` (a mapping, or a function that returns one, called only if needed):
     the simulated envelope for a state no structural bound covers; without it such a state is
-    a ValueError."""
+    a ValueError. ``spans``: parameters and coefficients as intervals (their commissioning
+    ranges) for the clamps, the bands and the inputs of the blocks; a block's matrix is taken
+    at ``values``."""
     coeffs = system.coefficient_values(values)
     known = {**values, **coeffs}
     subs = {sp.Symbol(k, real=True): v for k, v in known.items()}
     base: dict[str, Interval] = {k: Interval(v, v) for k, v in known.items()}
+    base.update(spans or {})
     base.update(input_ranges)
     law = system.continuous
     out: dict[str, tuple[Interval, str]] = {}
     for st in law.states:
         if st.clamp is not None:
-            lo, hi = (float(b.xreplace(subs)) for b in st.clamp)
+            lo, hi = interval_of(st.clamp[0], base).lo, interval_of(st.clamp[1], base).hi
             out[st.signal.name] = (Interval(lo, hi), "clamp")
     # a reset may put a state anywhere its reset expression reaches over the input ranges
     start = {sym.name: interval_of(e, base) for sym, e in system.reset}
