@@ -162,9 +162,10 @@ def test_coefficients_are_int16_with_16_significant_bits(params16):
         assert c16, name
         for n in c16:
             assert -(2**15) <= n.raw < 2**15
-            if n.iv.lo:  # at most half an LSB of an int16 with at least 14 significant bits
-                assert abs(n.raw / 2.0**n.frac - n.iv.lo) <= 2.0 ** -(n.frac + 1)
-                assert abs(n.raw) >= 2**13 or n.raw == round(n.iv.lo * 2.0**n.frac)
+            value = prog.nominal(n)
+            if value:  # at most half an LSB of an int16 with at least 14 significant bits
+                assert abs(n.raw / 2.0**n.frac - value) <= 2.0 ** -(n.frac + 1)
+                assert abs(n.raw) >= 2**13 or n.raw == round(value * 2.0**n.frac)
         for p in prog.params:
             assert p["bits"] in (16, 32)
 

@@ -92,6 +92,13 @@ class FixedProgram:
     def index(self) -> None:
         self._index = {n.id: n for n in (*self.step, *self.reset)}
 
+    def nominal(self, n: Node) -> float:
+        """The value of constant node ``n`` at the nominal parameters: a params field's (whose
+        interval is its range over the box of commissioning ranges), a literal's own."""
+        if n.id.startswith("p->"):
+            return next(p["value"] for p in self.params if p["name"] == n.id[3:])
+        return n.iv.lo
+
 
 def live_nodes(nodes: list[Node], roots) -> list[Node]:
     """The nodes the roots depend on, in order (inputs and states always kept)."""

@@ -57,7 +57,7 @@ def real_step(prog: FixedProgram, values: Mapping[str, float], exact: bool) -> d
     for n in prog.step:
         a = [v[x] for x in n.args]
         if n.op == "param":
-            v[n.id] = n.iv.lo if exact else n.raw / 2.0**n.frac
+            v[n.id] = prog.nominal(n) if exact else n.raw / 2.0**n.frac
         elif n.op in ("input", "state"):
             v[n.id] = values[n.name]
         elif n.op == "sum":
@@ -112,10 +112,11 @@ def precision_text(prog: FixedProgram, reference: FixedProgram | None) -> str:
     coefs = [n for n in prog.step if n.op == "param" and n.coef16]
     worst = 0.0
     for n in coefs:
-        rel = abs(n.raw / 2.0**n.frac - n.iv.lo) / abs(n.iv.lo) if n.iv.lo else 0.0
+        value = prog.nominal(n)
+        rel = abs(n.raw / 2.0**n.frac - value) / abs(value) if value else 0.0
         worst = max(worst, rel)
         label = n.id[3:] if n.id.startswith("p->") else f"{n.id} (literal)"
-        lines.append(f"  {label:<22}{n.iv.lo:>14.7g}  {format_name(n.frac) + ' int16':>13} "
+        lines.append(f"  {label:<22}{value:>14.7g}  {format_name(n.frac) + ' int16':>13} "
                      f"{rel:>15.2e}")
     lines.append(f"  largest relative coefficient error {worst:.2e} ({len(coefs)} coefficients)")
     g_exact, g_q = prefilter_dc_gain(prog, True), prefilter_dc_gain(prog, False)
