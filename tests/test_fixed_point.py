@@ -66,8 +66,11 @@ def test_range_sources(params):
     assert src["k"] == "clamp"
     assert src["pf_pos"] == src["pf_vel"] == src["pf_acc"] == src["z"] == "bounded-input bound"
     assert src["ie"] == "integration band (|s| <= s_band)"
-    assert design.fixed_program(params, "pid", EVIDENCE).states[-1]["source"] == \
-        "integration band (|u_raw| <= torque_limit)"
+    pid = {s["name"]: s for s in design.fixed_program(params, "pid", EVIDENCE).states}
+    assert pid["xi"]["source"] == "clamp"  # integrator clamping at the torque limit
+    from codegen.params import tuning_ranges
+
+    assert pid["xi"]["range"].hi >= tuning_ranges(params)["drive.torque_limit_nm"][1]
     # the prefilter's bound covers every set-point in the declared range and every reset angle
     prog = design.fixed_program(params, "asmc_dob", EVIDENCE)
     r = {s["name"]: s["range"] for s in prog.states}
@@ -120,11 +123,13 @@ def test_static_ranges_hold_for_any_input_sequence(params, name):
             seen[k] = [min(seen[k][0], v), max(seen[k][1], v)]
     for k, (lo, hi) in seen.items():
         assert box[k].contains(lo, hi), (k, (lo, hi), box[k])
-    # PID's integral term winds up far past the simulated envelope here: the static bound
-    # holds where the simulated one (the old source of the integrators' range) did not
+    # PID's integral term winds up to its clamp (+-torque_limit) here, past the largest value
+    # of the simulated scenarios: the range must come from the law (the clamp), not from the
+    # simulation (the old source of the integrators' range)
     if "xi" in seen:
         env = design.simulated_envelope(params, name, EVIDENCE)
-        assert max(abs(v) for v in seen["xi"]) > 8 * env["xi"].mag
+        reached = max(abs(v) for v in seen["xi"])
+        assert reached == params["drive.torque_limit_nm"] and reached > env["xi"].mag
 
 
 @pytest.mark.parametrize("name", CONTROLLERS)

@@ -26,11 +26,16 @@ PID_PARAMS = (
 
 
 def pid_terms(freeze=held) -> tuple[object, StateLaw]:
-    """The PID feedback Kp e + xi + Kd e' and its integral state xi (shared with pid_ff)."""
+    """The PID feedback Kp e + xi + Kd e' and its integral state xi (shared with pid_ff).
+
+    xi is kept within +-torque_limit (integrator clamping): an integral term beyond what the
+    drive can give is windup, and the bound is what gives its fixed-point format at any
+    sample rate and over the whole tuning range (the integration band alone bounds it only by
+    the whole declared range of e: +-567 N*m)."""
     xi = sym("xi")
     law = sym("kp") * e + xi + sym("kd") * e_dot
     state = StateLaw(Signal("xi", "N*m", "integral term Ki*int(e)"), sym("ki") * e, r * force,
-                     freeze=freeze)
+                     freeze=freeze, clamp=(-sym("torque_limit"), sym("torque_limit")))
     return law, state
 
 

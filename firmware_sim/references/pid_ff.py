@@ -41,7 +41,8 @@ class PIDFF(ReferenceBase):
         u, sat = self._saturate(feed_forward + self.kp * e + self.xi + self.kd * e_dot)
         self._advance_reference(theta, force_ref, force, sat)
         if not self._held(sat):
-            self.xi += self.ts * self.ki * e
+            # clamped at the torque limit, as the law's state (integrator clamping)
+            self.xi = min(max(self.xi + self.ts * self.ki * e, -self.tmax), self.tmax)
         nan = math.nan
         st = self._status(sat)
         return Output(u, pos, e, nan, nan, nan, bool(st & STATUS_SATURATED), st)

@@ -16,7 +16,7 @@ const pid_params_t pid_params_default = {
     .kp = 604651383, /* 144.160124 in Q9.22 */
     .jump_max = 53687091, /* 0.2 in Q3.28 */
     .stuck_angle = 2684355, /* 0.005 in Q2.29 */
-    .torque_limit = 1048576, /* 8 in Q14.17 */
+    .torque_limit_q17 = 1048576, /* 8 in Q14.17 */
     .c0 = 1047527424, /* 499.5 in Q10.21 */
     .dev_band = 31457280, /* 30 in Q11.20 */
     .c1_m1 = -266794, /* -1.9411803e-06 in */
@@ -35,8 +35,9 @@ const pid_params_t pid_params_default = {
     .c13 = 343597384, /* 0.01 in */
     .neg_c14 = -172710883, /* -3.92699082e-05 in */
     .dev_samples = 1048576000, /* 500 in Q10.21 */
+    .torque_limit_q23 = 67108864, /* 8 in Q8.23 */
     .c15 = 515969180, /* 1.92213498 in Q3.28 */
-    .lead_over_2pi = 5468522, /* 0.00127323954 in */
+    .lead_over_2pi = 21874089, /* 0.00127323954 in */
 };
 
 void pid_init(pid_state_t *st, const pid_params_t *p)
@@ -130,34 +131,34 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     const int32_t t35 = asmcgen_rsr32_small(in_force_ref, 1);
     const int32_t t36 = t34 - t35;
     const int32_t t37 = asmcgen_abs32(t36);
-    const bool t66 = t37 > p->dev_band;
-    const int32_t t38 = asmcgen_rsr32(st->th_prev, 1);
-    const int32_t t39 = t38 - t19;
-    const int32_t t40 = asmcgen_abs32(t39);
-    const bool t43 = t40 > p->jump_max;
-    const bool t44 = st->f_prev == in_force;
+    const bool t67 = t37 > p->dev_band;
+    const int32_t t40 = asmcgen_rsr32(st->th_prev, 1);
+    const int32_t t41 = t40 - t19;
+    const int32_t t42 = asmcgen_abs32(t41);
+    const bool t45 = t42 > p->jump_max;
+    const bool t46 = st->f_prev == in_force;
     st->f_prev = in_force;
-    const int32_t t46 = 0;
-    const int32_t t47 = asmcgen_max_i32(t46, in_theta);
-    const int32_t t48 = asmcgen_max_i32(t46, st->anchor);
-    const int32_t t49 = (int32_t)(- (int64_t)t47 + (int64_t)t48); /* in range by construction */
-    const int32_t t50 = asmcgen_abs32(t49);
-    const bool t53 = t50 > p->stuck_angle;
-    const bool t54 = t44 && t53;
-    status |= t54 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u;
-    const int32_t t171 = t44 ? st->anchor : in_theta;
+    const int32_t t48 = 0;
+    const int32_t t49 = asmcgen_max_i32(t48, in_theta);
+    const int32_t t50 = asmcgen_max_i32(t48, st->anchor);
+    const int32_t t51 = (int32_t)(- (int64_t)t49 + (int64_t)t50); /* in range by construction */
+    const int32_t t52 = asmcgen_abs32(t51);
+    const bool t55 = t52 > p->stuck_angle;
+    const bool t56 = t46 && t55;
+    status |= t56 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u;
+    const int32_t t171 = t46 ? st->anchor : in_theta;
     st->anchor = t171;
-    const bool t63 = st->dev_count > p->c0;
-    const bool t67 = t63 && t66;
-    status |= t67 ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u;
+    const bool t64 = st->dev_count > p->c0;
+    const bool t68 = t64 && t67;
+    status |= t68 ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u;
     const int32_t t175 = 2097152;
     const int32_t t179 = asmcgen_add_sat32(st->dev_count, t175);
     const int32_t t174 = 0;
-    const int32_t t180 = t66 ? t179 : t174;
+    const int32_t t180 = t67 ? t179 : t174;
     const int32_t t181 = asmcgen_max_i32(t174, t180);
     const int32_t t182 = asmcgen_min_i32(p->dev_samples, t181);
     st->dev_count = t182;
-    if (t43) {
+    if (t45) {
         const int32_t t72 = 0;
         out->torque = t72;
         out->status = status | ASMCGEN_STATUS_ENCODER_FAULT;
@@ -166,13 +167,13 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
         const int32_t t24 = asmcgen_rsr32_small(in_omega, 1);
         const int32_t t23 = asmcgen_rsr32(st->pf_vel, 1);
         const int32_t t25 = t23 - t24;
-        const int32_t t32 = asmcgen_rsr32(st->xi, 4);
+        const int32_t t32 = asmcgen_rsr32(st->xi, 6);
         const int32_t t33 = asmcgen_rsr64_hi(asmcgen_lsl64((int64_t)t32, 32) + asmcgen_mul64(p->kd, t25) + asmcgen_mul64(p->kp, t21)); /* in range by construction */
-        const int32_t t56 = asmcgen_abs32(t33);
-        const bool t59 = t56 > p->torque_limit;
-        const int32_t t69 = (int32_t)(- (int64_t)p->torque_limit); /* in range by construction */
-        const int32_t t70 = asmcgen_max_i32(t69, t33);
-        const int32_t t71 = asmcgen_min_i32(p->torque_limit, t70);
+        const int32_t t58 = asmcgen_abs32(t33);
+        const bool t60 = t58 > p->torque_limit_q17;
+        const int32_t t69 = (int32_t)(- (int64_t)p->torque_limit_q17); /* in range by construction */
+        const int32_t t70 = asmcgen_max_i32(t33, t69);
+        const int32_t t71 = asmcgen_min_i32(p->torque_limit_q17, t70);
         out->torque = t71;
         const int32_t t91 = asmcgen_rsr64_hi(asmcgen_mul64(p->c1_m1, st->pf_pos) + asmcgen_mul64(p->c2, st->pf_acc) + asmcgen_mul64(p->c3, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c4, in_force_ref), 1)); /* in range by construction */
         const int32_t t92 = asmcgen_rsr32_small(t91, 5);
@@ -186,13 +187,11 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
         const int32_t t144 = asmcgen_rsr32_small(t143, 2);
         const int32_t t145 = asmcgen_add_sat32(st->pf_acc, t144);
         st->pf_acc = t145;
-        if (t59) {
+        if (t60) {
             out->status = status | ASMCGEN_STATUS_SATURATED;
         } else {
-            const int32_t t189 = asmcgen_rsr64_hi(asmcgen_mul64(p->c15, t21)); /* in range by construction */
-            const int32_t t190 = asmcgen_rsr32_small(t189, 2);
+            const int32_t t190 = asmcgen_rsr64_hi(asmcgen_mul64(p->c15, t21)); /* in range by construction */
             const int32_t t191 = asmcgen_add_sat32(st->xi, t190);
-            st->xi = t191;
             const int32_t t15 = asmcgen_rsr32(st->trim, 3);
             const int32_t t152 = t19 - t15;
             const int32_t t153 = 0;
@@ -202,8 +201,12 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
             const int32_t t150 = (int32_t)(- (int64_t)p->trim_max); /* in range by construction */
             const int32_t t166 = asmcgen_max_i32(t150, t165);
             const int32_t t167 = asmcgen_min_i32(p->trim_max, t166);
-            const int32_t t169 = t54 ? st->trim : t167;
+            const int32_t t169 = t56 ? st->trim : t167;
             st->trim = t169;
+            const int32_t t184 = (int32_t)(- (int64_t)p->torque_limit_q23); /* in range by construction */
+            const int32_t t192 = asmcgen_max_i32(t184, t191);
+            const int32_t t193 = asmcgen_min_i32(p->torque_limit_q23, t192);
+            st->xi = t193;
             out->status = status;
         }
     }

@@ -116,7 +116,7 @@ typedef struct {
     int32_t kp; /**< [Q9.22] kp = 144.160124, quantisation error 1.2e-07 */
     int32_t jump_max; /**< [Q3.28] jump_max = 0.2, quantisation error 7.5e-10 */
     int32_t stuck_angle; /**< [Q2.29] stuck_angle = 0.005, quantisation error 8.2e-10 */
-    int32_t torque_limit; /**< [Q14.17] torque_limit = 8, quantisation error 3.8e-06 */
+    int32_t torque_limit_q17; /**< [Q14.17] torque_limit = 8, quantisation error 3.8e-06 */
     int32_t c0; /**< [Q10.21] c0 = 499.5, quantisation error 0 */
     int32_t dev_band; /**< [Q11.20] dev_band = 30, quantisation error 0 */
     int32_t c1_m1; /**< [Q-6.37] c1_m1 = -1.9411803e-06, quantisation error 1.5e-12 */
@@ -135,8 +135,9 @@ typedef struct {
     int32_t c13; /**< [Q-4.35] c13 = 0.01, quantisation error 1.5e-11 */
     int32_t neg_c14; /**< [Q-11.42] -c14 = -3.92699082e-05, quantisation error 1.1e-13 */
     int32_t dev_samples; /**< [Q10.21] dev_samples = 500, quantisation error 0 */
+    int32_t torque_limit_q23; /**< [Q8.23] torque_limit = 8, quantisation error 6e-08 */
     int32_t c15; /**< [Q3.28] c15 = 1.92213498, quantisation error 1.9e-09 */
-    int32_t lead_over_2pi; /**< [Q-1.32] lead_over_2pi = 0.00127323954, quantisation error 4.8e-11 */
+    int32_t lead_over_2pi; /**< [Q-3.34] lead_over_2pi = 0.00127323954, quantisation error 1.1e-11 */
 } pid_params_t;
 
 /** State: RAM, one per axis. */
@@ -150,7 +151,7 @@ typedef struct {
     int32_t f_prev; /**< [N, Q10.21] previous load-cell reading */
     int32_t anchor; /**< [rad, Q2.29] angle at the last change of the load-cell reading */
     int32_t dev_count; /**< [samples, Q10.21] consecutive samples with |force_ref - force| above the band */
-    int32_t xi; /**< [N*m, Q10.21] integral term Ki*int(e) */
+    int32_t xi; /**< [N*m, Q8.23] integral term Ki*int(e) */
     bool ready; /**< [1] true after a reset */
 } pid_state_t;
 

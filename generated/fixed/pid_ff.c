@@ -18,7 +18,7 @@ const pid_ff_params_t pid_ff_params_default = {
     .neg_kd = -56605019, /* -3.37392203 in Q7.24 */
     .jump_max = 53687091, /* 0.2 in Q3.28 */
     .stuck_angle = 2684355, /* 0.005 in Q2.29 */
-    .torque_limit = 1048576, /* 8 in Q14.17 */
+    .torque_limit_q17 = 1048576, /* 8 in Q14.17 */
     .c1 = 1047527424, /* 499.5 in Q10.21 */
     .dev_band = 31457280, /* 30 in Q11.20 */
     .c2_m1 = -266794, /* -1.9411803e-06 in */
@@ -37,8 +37,9 @@ const pid_ff_params_t pid_ff_params_default = {
     .c14 = 343597384, /* 0.01 in */
     .neg_c15 = -172710883, /* -3.92699082e-05 in */
     .dev_samples = 1048576000, /* 500 in Q10.21 */
+    .torque_limit_q23 = 67108864, /* 8 in Q8.23 */
     .c16 = 515969180, /* 1.92213498 in Q3.28 */
-    .lead_over_2pi = 5468522, /* 0.00127323954 in */
+    .lead_over_2pi = 21874089, /* 0.00127323954 in */
 };
 
 void pid_ff_init(pid_ff_state_t *st, const pid_ff_params_t *p)
@@ -132,46 +133,46 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
     const int32_t t41 = asmcgen_rsr32_small(in_force_ref, 1);
     const int32_t t42 = t40 - t41;
     const int32_t t43 = asmcgen_abs32(t42);
-    const bool t72 = t43 > p->dev_band;
-    const int32_t t44 = asmcgen_rsr32(st->th_prev, 1);
-    const int32_t t45 = t44 - t19;
-    const int32_t t46 = asmcgen_abs32(t45);
-    const bool t49 = t46 > p->jump_max;
-    const bool t50 = st->f_prev == in_force;
+    const bool t73 = t43 > p->dev_band;
+    const int32_t t46 = asmcgen_rsr32(st->th_prev, 1);
+    const int32_t t47 = t46 - t19;
+    const int32_t t48 = asmcgen_abs32(t47);
+    const bool t51 = t48 > p->jump_max;
+    const bool t52 = st->f_prev == in_force;
     st->f_prev = in_force;
-    const int32_t t52 = 0;
-    const int32_t t53 = asmcgen_max_i32(t52, in_theta);
-    const int32_t t54 = asmcgen_max_i32(t52, st->anchor);
-    const int32_t t55 = (int32_t)(- (int64_t)t53 + (int64_t)t54); /* in range by construction */
-    const int32_t t56 = asmcgen_abs32(t55);
-    const bool t59 = t56 > p->stuck_angle;
-    const bool t60 = t50 && t59;
-    status |= t60 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u;
-    const int32_t t177 = t50 ? st->anchor : in_theta;
+    const int32_t t54 = 0;
+    const int32_t t55 = asmcgen_max_i32(t54, in_theta);
+    const int32_t t56 = asmcgen_max_i32(t54, st->anchor);
+    const int32_t t57 = (int32_t)(- (int64_t)t55 + (int64_t)t56); /* in range by construction */
+    const int32_t t58 = asmcgen_abs32(t57);
+    const bool t61 = t58 > p->stuck_angle;
+    const bool t62 = t52 && t61;
+    status |= t62 ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u;
+    const int32_t t177 = t52 ? st->anchor : in_theta;
     st->anchor = t177;
-    const bool t69 = st->dev_count > p->c1;
-    const bool t73 = t69 && t72;
-    status |= t73 ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u;
+    const bool t70 = st->dev_count > p->c1;
+    const bool t74 = t70 && t73;
+    status |= t74 ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u;
     const int32_t t181 = 2097152;
     const int32_t t185 = asmcgen_add_sat32(st->dev_count, t181);
     const int32_t t180 = 0;
-    const int32_t t186 = t72 ? t185 : t180;
+    const int32_t t186 = t73 ? t185 : t180;
     const int32_t t187 = asmcgen_max_i32(t180, t186);
     const int32_t t188 = asmcgen_min_i32(p->dev_samples, t187);
     st->dev_count = t188;
-    if (t49) {
+    if (t51) {
         const int32_t t78 = 0;
         out->torque = t78;
         out->status = status | ASMCGEN_STATUS_ENCODER_FAULT;
     } else {
         st->th_prev = in_theta;
-        const int32_t t38 = asmcgen_rsr32(st->xi, 4);
+        const int32_t t38 = asmcgen_rsr32(st->xi, 6);
         const int32_t t39 = asmcgen_rsr64_hi(asmcgen_lsl64((int64_t)t38, 32) + asmcgen_mul64(p->c0, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_mul64(p->kp, t21) + asmcgen_mul64(p->neg_kd, in_omega)); /* in range by construction */
-        const int32_t t62 = asmcgen_abs32(t39);
-        const bool t65 = t62 > p->torque_limit;
-        const int32_t t75 = (int32_t)(- (int64_t)p->torque_limit); /* in range by construction */
-        const int32_t t76 = asmcgen_max_i32(t75, t39);
-        const int32_t t77 = asmcgen_min_i32(p->torque_limit, t76);
+        const int32_t t64 = asmcgen_abs32(t39);
+        const bool t66 = t64 > p->torque_limit_q17;
+        const int32_t t75 = (int32_t)(- (int64_t)p->torque_limit_q17); /* in range by construction */
+        const int32_t t76 = asmcgen_max_i32(t39, t75);
+        const int32_t t77 = asmcgen_min_i32(p->torque_limit_q17, t76);
         out->torque = t77;
         const int32_t t97 = asmcgen_rsr64_hi(asmcgen_mul64(p->c2_m1, st->pf_pos) + asmcgen_mul64(p->c3, st->pf_acc) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c5, in_force_ref), 1)); /* in range by construction */
         const int32_t t98 = asmcgen_rsr32_small(t97, 5);
@@ -185,13 +186,11 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
         const int32_t t150 = asmcgen_rsr32_small(t149, 2);
         const int32_t t151 = asmcgen_add_sat32(st->pf_acc, t150);
         st->pf_acc = t151;
-        if (t65) {
+        if (t66) {
             out->status = status | ASMCGEN_STATUS_SATURATED;
         } else {
-            const int32_t t195 = asmcgen_rsr64_hi(asmcgen_mul64(p->c16, t21)); /* in range by construction */
-            const int32_t t196 = asmcgen_rsr32_small(t195, 2);
+            const int32_t t196 = asmcgen_rsr64_hi(asmcgen_mul64(p->c16, t21)); /* in range by construction */
             const int32_t t197 = asmcgen_add_sat32(st->xi, t196);
-            st->xi = t197;
             const int32_t t15 = asmcgen_rsr32(st->trim, 3);
             const int32_t t158 = t19 - t15;
             const int32_t t159 = 0;
@@ -201,8 +200,12 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
             const int32_t t156 = (int32_t)(- (int64_t)p->trim_max); /* in range by construction */
             const int32_t t172 = asmcgen_max_i32(t156, t171);
             const int32_t t173 = asmcgen_min_i32(p->trim_max, t172);
-            const int32_t t175 = t60 ? st->trim : t173;
+            const int32_t t175 = t62 ? st->trim : t173;
             st->trim = t175;
+            const int32_t t190 = (int32_t)(- (int64_t)p->torque_limit_q23); /* in range by construction */
+            const int32_t t198 = asmcgen_max_i32(t190, t197);
+            const int32_t t199 = asmcgen_min_i32(p->torque_limit_q23, t198);
+            st->xi = t199;
             out->status = status;
         }
     }

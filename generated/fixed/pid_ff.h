@@ -118,7 +118,7 @@ typedef struct {
     int32_t neg_kd; /**< [Q7.24] -kd = -3.37392203, quantisation error 3e-08 */
     int32_t jump_max; /**< [Q3.28] jump_max = 0.2, quantisation error 7.5e-10 */
     int32_t stuck_angle; /**< [Q2.29] stuck_angle = 0.005, quantisation error 8.2e-10 */
-    int32_t torque_limit; /**< [Q14.17] torque_limit = 8, quantisation error 3.8e-06 */
+    int32_t torque_limit_q17; /**< [Q14.17] torque_limit = 8, quantisation error 3.8e-06 */
     int32_t c1; /**< [Q10.21] c1 = 499.5, quantisation error 0 */
     int32_t dev_band; /**< [Q11.20] dev_band = 30, quantisation error 0 */
     int32_t c2_m1; /**< [Q-6.37] c2_m1 = -1.9411803e-06, quantisation error 1.5e-12 */
@@ -137,8 +137,9 @@ typedef struct {
     int32_t c14; /**< [Q-4.35] c14 = 0.01, quantisation error 1.5e-11 */
     int32_t neg_c15; /**< [Q-11.42] -c15 = -3.92699082e-05, quantisation error 1.1e-13 */
     int32_t dev_samples; /**< [Q10.21] dev_samples = 500, quantisation error 0 */
+    int32_t torque_limit_q23; /**< [Q8.23] torque_limit = 8, quantisation error 6e-08 */
     int32_t c16; /**< [Q3.28] c16 = 1.92213498, quantisation error 1.9e-09 */
-    int32_t lead_over_2pi; /**< [Q-1.32] lead_over_2pi = 0.00127323954, quantisation error 4.8e-11 */
+    int32_t lead_over_2pi; /**< [Q-3.34] lead_over_2pi = 0.00127323954, quantisation error 1.1e-11 */
 } pid_ff_params_t;
 
 /** State: RAM, one per axis. */
@@ -152,7 +153,7 @@ typedef struct {
     int32_t f_prev; /**< [N, Q10.21] previous load-cell reading */
     int32_t anchor; /**< [rad, Q2.29] angle at the last change of the load-cell reading */
     int32_t dev_count; /**< [samples, Q10.21] consecutive samples with |force_ref - force| above the band */
-    int32_t xi; /**< [N*m, Q10.21] integral term Ki*int(e) */
+    int32_t xi; /**< [N*m, Q8.23] integral term Ki*int(e) */
     bool ready; /**< [1] true after a reset */
 } pid_ff_state_t;
 

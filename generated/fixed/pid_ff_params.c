@@ -79,8 +79,8 @@ pid_ff_tune_status_t pid_ff_params_compute(const pid_ff_tuning_t *t,
     if (!pid_ff_tune_raw(0.23008105694691386 - w0, 16777216.0, -86837588, -26372450, &v_neg_kd)) {
         return PID_FF_TUNE_FORMAT;
     }
-    int32_t v_torque_limit;
-    if (!pid_ff_tune_raw(t->drive_torque_limit_nm, 131072.0, 262144, 1310720, &v_torque_limit)) {
+    int32_t v_torque_limit_q17;
+    if (!pid_ff_tune_raw(t->drive_torque_limit_nm, 131072.0, 262144, 1310720, &v_torque_limit_q17)) {
         return PID_FF_TUNE_FORMAT;
     }
     int32_t v_c14;
@@ -89,6 +89,10 @@ pid_ff_tune_status_t pid_ff_params_compute(const pid_ff_tuning_t *t,
     }
     int32_t v_neg_c15;
     if (!pid_ff_tune_raw(-3.926990816987241e-06*t->trim_gain_rad_s, 4398046511104.0, -690843530, 0, &v_neg_c15)) {
+        return PID_FF_TUNE_FORMAT;
+    }
+    int32_t v_torque_limit_q23;
+    if (!pid_ff_tune_raw(t->drive_torque_limit_nm, 8388608.0, 16777216, 83886080, &v_torque_limit_q23)) {
         return PID_FF_TUNE_FORMAT;
     }
     int32_t v_c16;
@@ -103,7 +107,7 @@ pid_ff_tune_status_t pid_ff_params_compute(const pid_ff_tuning_t *t,
     out->neg_kd = v_neg_kd;
     out->jump_max = pid_ff_params_default.jump_max;
     out->stuck_angle = pid_ff_params_default.stuck_angle;
-    out->torque_limit = v_torque_limit;
+    out->torque_limit_q17 = v_torque_limit_q17;
     out->c1 = pid_ff_params_default.c1;
     out->dev_band = pid_ff_params_default.dev_band;
     out->c2_m1 = pid_ff_params_default.c2_m1;
@@ -122,6 +126,7 @@ pid_ff_tune_status_t pid_ff_params_compute(const pid_ff_tuning_t *t,
     out->c14 = v_c14;
     out->neg_c15 = v_neg_c15;
     out->dev_samples = pid_ff_params_default.dev_samples;
+    out->torque_limit_q23 = v_torque_limit_q23;
     out->c16 = v_c16;
     out->lead_over_2pi = pid_ff_params_default.lead_over_2pi;
     return PID_FF_TUNE_OK;

@@ -74,8 +74,8 @@ pid_tune_status_t pid_params_compute(const pid_tuning_t *t,
     if (!pid_tune_raw(0.090100077219234*t->lambda_rad_s*t->lambda_rad_s, 4194304.0, 151162846, 1360465611, &v_kp)) {
         return PID_TUNE_FORMAT;
     }
-    int32_t v_torque_limit;
-    if (!pid_tune_raw(t->drive_torque_limit_nm, 131072.0, 262144, 1310720, &v_torque_limit)) {
+    int32_t v_torque_limit_q17;
+    if (!pid_tune_raw(t->drive_torque_limit_nm, 131072.0, 262144, 1310720, &v_torque_limit_q17)) {
         return PID_TUNE_FORMAT;
     }
     int32_t v_c13;
@@ -84,6 +84,10 @@ pid_tune_status_t pid_params_compute(const pid_tuning_t *t,
     }
     int32_t v_neg_c14;
     if (!pid_tune_raw(-3.926990816987241e-06*t->trim_gain_rad_s, 4398046511104.0, -690843530, 0, &v_neg_c14)) {
+        return PID_TUNE_FORMAT;
+    }
+    int32_t v_torque_limit_q23;
+    if (!pid_tune_raw(t->drive_torque_limit_nm, 8388608.0, 16777216, 83886080, &v_torque_limit_q23)) {
         return PID_TUNE_FORMAT;
     }
     int32_t v_c15;
@@ -96,7 +100,7 @@ pid_tune_status_t pid_params_compute(const pid_tuning_t *t,
     out->kp = v_kp;
     out->jump_max = pid_params_default.jump_max;
     out->stuck_angle = pid_params_default.stuck_angle;
-    out->torque_limit = v_torque_limit;
+    out->torque_limit_q17 = v_torque_limit_q17;
     out->c0 = pid_params_default.c0;
     out->dev_band = pid_params_default.dev_band;
     out->c1_m1 = pid_params_default.c1_m1;
@@ -115,6 +119,7 @@ pid_tune_status_t pid_params_compute(const pid_tuning_t *t,
     out->c13 = v_c13;
     out->neg_c14 = v_neg_c14;
     out->dev_samples = pid_params_default.dev_samples;
+    out->torque_limit_q23 = v_torque_limit_q23;
     out->c15 = v_c15;
     out->lead_over_2pi = pid_params_default.lead_over_2pi;
     return PID_TUNE_OK;

@@ -194,12 +194,13 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
         out->status = status | ASMCGEN_STATUS_ENCODER_FAULT | (y_load_cell_fault ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (y_force_deviation ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
     } else {
         const float w3 = p->kd*(-g.omega + st->pf_vel) + p->kp*w2 + st->xi;
+        const float w5 = -p->torque_limit;
         const bool y_saturated = pid_abs(w3) > p->torque_limit;
+        const float y_torque = pid_min(p->torque_limit, pid_max(w3, w5));
         const float pf_pos_next = p->c1*st->pf_pos + p->c2*st->pf_acc + p->c3*st->pf_vel + p->c4*g.force_ref;
         const float pf_vel_next = p->c5*st->pf_vel + p->c6*st->pf_acc - p->c7*st->pf_pos + p->c8*g.force_ref;
         const float pf_acc_next = -p->c10*st->pf_vel - p->c11*st->pf_pos + p->c12*g.force_ref + p->c9*st->pf_acc;
         if (y_saturated) {
-            const float y_torque = pid_min(p->torque_limit, pid_max(-p->torque_limit, w3));
             if (!pid_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + dev_count_next)) {
                 pid_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
                 return;
@@ -217,12 +218,12 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
             out->status = status | (y_load_cell_fault ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | ASMCGEN_STATUS_SATURATED | (y_force_deviation ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
         } else {
             const float trim_next = ((y_load_cell_fault) ? (st->trim) : (pid_min(p->trim_max, pid_max(-p->trim_max, p->c13*pid_max(0.0f, g.theta - st->trim) - p->c14*g.force + st->trim))));
-            const float xi_next = p->c15*w2 + st->xi;
-            if (!pid_finite(w3 + pf_pos_next + pf_vel_next + pf_acc_next + trim_next + dev_count_next + xi_next)) {
+            const float xi_next = pid_min(p->torque_limit, pid_max(w5, p->c15*w2 + st->xi));
+            if (!pid_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + trim_next + dev_count_next + xi_next)) {
                 pid_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
                 return;
             }
-            out->torque = w3;
+            out->torque = y_torque;
             out->theta_d = w1;
             out->error = w2;
             st->pf_pos = pf_pos_next;

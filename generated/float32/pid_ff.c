@@ -196,12 +196,13 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
         out->status = status | ASMCGEN_STATUS_ENCODER_FAULT | (y_load_cell_fault ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | (y_force_deviation ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
     } else {
         const float w3 = p->c0*st->pf_vel + p->inertia*st->pf_acc - p->kd*g.omega + p->kp*w2 + st->xi;
+        const float w5 = -p->torque_limit;
         const bool y_saturated = pid_ff_abs(w3) > p->torque_limit;
+        const float y_torque = pid_ff_min(p->torque_limit, pid_ff_max(w3, w5));
         const float pf_pos_next = p->c2*st->pf_pos + p->c3*st->pf_acc + p->c4*st->pf_vel + p->c5*g.force_ref;
         const float pf_vel_next = p->c6*st->pf_vel + p->c7*st->pf_acc - p->c8*st->pf_pos + p->c9*g.force_ref;
         const float pf_acc_next = p->c10*st->pf_acc - p->c11*st->pf_vel - p->c12*st->pf_pos + p->c13*g.force_ref;
         if (y_saturated) {
-            const float y_torque = pid_ff_min(p->torque_limit, pid_ff_max(-p->torque_limit, w3));
             if (!pid_ff_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + dev_count_next)) {
                 pid_ff_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
                 return;
@@ -219,12 +220,12 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
             out->status = status | (y_load_cell_fault ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | ASMCGEN_STATUS_SATURATED | (y_force_deviation ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
         } else {
             const float trim_next = ((y_load_cell_fault) ? (st->trim) : (pid_ff_min(p->trim_max, pid_ff_max(-p->trim_max, p->c14*pid_ff_max(0.0f, g.theta - st->trim) - p->c15*g.force + st->trim))));
-            const float xi_next = p->c16*w2 + st->xi;
-            if (!pid_ff_finite(w3 + pf_pos_next + pf_vel_next + pf_acc_next + trim_next + dev_count_next + xi_next)) {
+            const float xi_next = pid_ff_min(p->torque_limit, pid_ff_max(w5, p->c16*w2 + st->xi));
+            if (!pid_ff_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + trim_next + dev_count_next + xi_next)) {
                 pid_ff_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
                 return;
             }
-            out->torque = w3;
+            out->torque = y_torque;
             out->theta_d = w1;
             out->error = w2;
             st->pf_pos = pf_pos_next;
