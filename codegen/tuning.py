@@ -81,15 +81,27 @@ class Box:
     law: Mapping[str, sp.Expr]
     coefficients: Mapping[str, sp.Expr]  # hoisted coefficient -> expression of the tunables
 
+    def __post_init__(self):
+        # what resolve() and span() found, per expression (the lowering asks for the same
+        # coefficient's range many times): pure functions of the box, kept with it
+        object.__setattr__(self, "_memo", {})
+        object.__setattr__(self, "_subs", {sp.Symbol(k, real=True): e for k, e in
+                                           {**self.law, **self.coefficients}.items()})
+
     def resolve(self, expr: sp.Expr) -> sp.Expr:
         """``expr`` (law parameters, hoisted coefficients) in the tuned symbols."""
-        subs = {sp.Symbol(k, real=True): e for k, e in {**self.law, **self.coefficients}.items()}
-        return sp.sympify(expr).xreplace(subs)
+        key = ("resolve", expr)
+        if key not in self._memo:
+            self._memo[key] = sp.sympify(expr).xreplace(self._subs)
+        return self._memo[key]
 
     def span(self, expr: sp.Expr, fixed: Mapping[sp.Symbol, float] | None = None) -> Interval:
         """Range of ``expr`` over the box (``fixed``: some tuned symbols at a value): its
         corners and a grid inside."""
-        return _span(self.resolve(expr).xreplace(fixed or {}), self.tunables)
+        key = ("span", expr, tuple(sorted((fixed or {}).items(), key=lambda kv: str(kv[0]))))
+        if key not in self._memo:
+            self._memo[key] = _span(self.resolve(expr).xreplace(fixed or {}), self.tunables)
+        return self._memo[key]
 
     def at(self, values: Mapping[str, float]) -> dict[str, float]:
         """The law's parameter values at a point of the box (tunable field -> value)."""
