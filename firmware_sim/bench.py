@@ -249,8 +249,14 @@ GENERATE_CASES = (
     ("float32", "float32", ()),
     ("fixed", "fixed", ()),
     ("fixed at 10 kHz", "fixed", ("controller.sample_time_s=1e-4",)),
-    ("fixed at 20 kHz", "fixed", ("controller.sample_time_s=5e-5",)),
+    # At 20 kHz the default [tuning] box (lambda down to 20 rad/s) needs int(e) in, too
+    # coarse for one encoder count of error over one sample (the generator refuses it in one
+    # line, tests/test_fixed_point.py): the row narrows the SMC and ASMC-DOB lambda box to 25.
+    ("fixed at 20 kHz, lambda box [25, 60]", "fixed",
+     ("controller.sample_time_s=5e-5", "tuning.smc.lambda_rad_s=[25,60]",
+      "tuning.asmc_dob.lambda_rad_s=[25,60]")),
     ("float64", "float64", ()),
+    ("fixed at 20 kHz, default box", "fixed", ("controller.sample_time_s=5e-5",)),
     ("fixed at 100 kHz", "fixed", ("controller.sample_time_s=1e-5",)),
 )
 

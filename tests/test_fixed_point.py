@@ -132,6 +132,24 @@ def test_static_ranges_hold_for_any_input_sequence(params, name):
         assert reached == params["drive.torque_limit_nm"] and reached > env["xi"].mag
 
 
+def test_a_box_the_format_cannot_hold_at_the_rate_is_refused(tmp_path, capsys):
+    """At 20 kHz one encoder count of error over one sample is 2.4e-9 rad*s, below 16 LSB of
+    the format int(e) needs for lambda down to 20 rad/s (the default box): one line, exit 2,
+    nothing written; with the lambda box from 25 rad/s the drop is made."""
+    from asmcgen.cli import main
+
+    rate = ["--set", "controller.sample_time_s=5e-5"]
+    out = tmp_path / "drop"
+    assert main(["generate", "--numeric", "fixed", *rate, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "state ie" in err and "16 LSB" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+    narrow = ["--set", "tuning.smc.lambda_rad_s=[25,60]", "--set",
+              "tuning.asmc_dob.lambda_rad_s=[25,60]"]
+    assert main(["generate", "--numeric", "fixed", *rate, *narrow, "--out", str(out)]) == 0
+    assert (out / "smc.c").exists()
+
+
 @pytest.mark.parametrize("name", CONTROLLERS)
 def test_ranges_do_not_depend_on_the_sample_rate(params, name):
     """1 kHz and 20 kHz give about the same analysed ranges (up to the one-step increment of

@@ -224,5 +224,6 @@ def test_bench_host_only_json(tmp_path, capsys):
     assert "batch" in capsys.readouterr().out
     # the generation rows: every drop made, at 1, 10 and 20 kHz
     gen = doc["generate"]
-    assert list(gen) == ["float32", "fixed", "fixed at 10 kHz", "fixed at 20 kHz"]
+    assert list(gen) == ["float32", "fixed", "fixed at 10 kHz",
+                         "fixed at 20 kHz, lambda box [25, 60]"]
     assert all(r["ok"] and r["wall_s"] > 0 for r in gen.values()), gen
