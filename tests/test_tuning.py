@@ -332,7 +332,10 @@ def test_symmetric_torque_clamp_at_every_limit(params, tuned, numeric, name):
         assert code == 0
         c = CController(mod, name)
         c.params[0] = out[0]
-        raw_limit = out.torque_limit if numeric == "fixed" else None
+        # the limit's field at the torque's format (a law that also compares with the limit
+        # at another format, PID's integrator clamp, has one field per format)
+        field = "torque_limit" if hasattr(out, "torque_limit") else f"torque_limit_q{frac}"
+        raw_limit = getattr(out, field) if numeric == "fixed" else None
         torques = []
         c.reset(-0.5, 0.0, 700.0, 0.0)  # free air, full set-point: push
         torques += [c.step(-0.5, 0.0, 700.0, 0.0).torque for _ in range(400)]
