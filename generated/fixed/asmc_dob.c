@@ -149,7 +149,6 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
     const int32_t t19 = asmcgen_rsr32(st->trim, 4);
     const int32_t t20 = t18 + t19;
     out->theta_d = t20;
-    const int32_t t21 = asmcgen_rsr32_small(in_theta, 1);
     const int32_t t22 = asmcgen_rsr32_small(in_theta, 2);
     const int32_t t23 = - t22 + t18 + t19;
     out->error = t23;
@@ -163,10 +162,6 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
     const int32_t t50 = t48 - t49;
     const int32_t t51 = asmcgen_abs32(t50);
     const bool t81 = t51 > p->dev_band;
-    const int32_t t53 = asmcgen_rsr32(st->th_prev, 1);
-    const int32_t t54 = t53 - t21;
-    const int32_t t55 = asmcgen_abs32(t54);
-    const bool t58 = t55 > p->jump_max;
     const bool t59 = st->f_prev == in_force;
     st->f_prev = in_force;
     const int32_t t61 = 0;
@@ -191,6 +186,11 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
     const int32_t t201 = asmcgen_max_i32(t194, t200);
     const int32_t t202 = asmcgen_min_i32(p->dev_samples, t201);
     st->dev_count = t202;
+    const int32_t t21 = asmcgen_rsr32_small(in_theta, 1);
+    const int32_t t53 = asmcgen_rsr32(st->th_prev, 1);
+    const int32_t t54 = t53 - t21;
+    const int32_t t55 = asmcgen_abs32(t54);
+    const bool t58 = t55 > p->jump_max;
     if (t58) {
         const int32_t t87 = 0;
         out->torque = t87;
@@ -200,14 +200,12 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
         const int32_t t34 = asmcgen_sgn_i32(t30);
         const int32_t t46 = asmcgen_rsr32(st->k, 13);
         const int32_t t47 = asmcgen_rsr64_hi(asmcgen_lsl64((int64_t)t45, 32) + asmcgen_mul64(p->c3, t23) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_lsl64(asmcgen_mulsgn64(t46, t34), 32) + asmcgen_mul64(p->neg_c0, in_omega)); /* in range by construction */
-        const int32_t t71 = asmcgen_abs32(t47);
-        const bool t74 = t71 > p->torque_limit;
         const int32_t t84 = (int32_t)(- (int64_t)p->torque_limit); /* in range by construction */
         const int32_t t85 = asmcgen_max_i32(t84, t47);
         const int32_t t86 = asmcgen_min_i32(p->torque_limit, t85);
         out->torque = t86;
         const int32_t t228 = asmcgen_rsr64_hi(asmcgen_mul64(p->c21_m1, st->z) + asmcgen_mul64(p->c22, t86) + asmcgen_rsr64(asmcgen_mul64(p->c23, in_omega), 5)); /* in range by construction */
-        const int32_t t229 = asmcgen_sat32(((int64_t)st->z + asmcgen_lsl64((int64_t)t228, 2)));
+        const int32_t t229 = asmcgen_add_sat32(st->z, t228 * 4);
         st->z = t229;
         const int32_t t111 = asmcgen_rsr64_hi(asmcgen_rsr64(asmcgen_mul64(p->c10, in_force_ref), 1) + asmcgen_mul64(p->c7_m1, st->pf_pos) + asmcgen_mul64(p->c8, st->pf_acc) + asmcgen_mul64(p->c9, st->pf_vel)); /* in range by construction */
         const int32_t t112 = asmcgen_rsr32_small(t111, 5);
@@ -221,6 +219,8 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
         const int32_t t164 = asmcgen_rsr32_small(t163, 2);
         const int32_t t165 = asmcgen_add_sat32(st->pf_acc, t164);
         st->pf_acc = t165;
+        const int32_t t71 = asmcgen_abs32(t47);
+        const bool t74 = t71 > p->torque_limit;
         if (t74) {
             out->status = status | ASMCGEN_STATUS_SATURATED;
         } else {
@@ -249,7 +249,7 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
             const int32_t t250 = asmcgen_rsr64_hi(asmcgen_mul64(p->neg_leakage, st->k) + asmcgen_lsl64(asmcgen_mulsgn64(t245, t243), 33) + asmcgen_lsl64((int64_t)p->c24, 19)); /* in range by construction */
             const int32_t t251 = asmcgen_rsr64_hi(asmcgen_mul64(p->Ts, t250)); /* in range by construction */
             const int32_t t253 = t236 ? t251 : p->Ts_adapt_eta;
-            const int32_t t257 = asmcgen_sat32(((int64_t)st->k + asmcgen_lsl64((int64_t)t253, 2)));
+            const int32_t t257 = asmcgen_add_sat32(st->k, t253 * 4);
             const int32_t t258 = asmcgen_max_i32(p->adapt_eta, t257);
             const int32_t t259 = asmcgen_min_i32(p->gain_max, t258);
             st->k = t259;

@@ -123,7 +123,6 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     const int32_t t17 = asmcgen_rsr32(st->trim, 4);
     const int32_t t18 = t16 + t17;
     out->theta_d = t18;
-    const int32_t t19 = asmcgen_rsr32_small(in_theta, 1);
     const int32_t t20 = asmcgen_rsr32_small(in_theta, 2);
     const int32_t t21 = - t20 + t16 + t17;
     out->error = t21;
@@ -132,10 +131,6 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     const int32_t t36 = t34 - t35;
     const int32_t t37 = asmcgen_abs32(t36);
     const bool t67 = t37 > p->dev_band;
-    const int32_t t40 = asmcgen_rsr32(st->th_prev, 1);
-    const int32_t t41 = t40 - t19;
-    const int32_t t42 = asmcgen_abs32(t41);
-    const bool t45 = t42 > p->jump_max;
     const bool t46 = st->f_prev == in_force;
     st->f_prev = in_force;
     const int32_t t48 = 0;
@@ -158,6 +153,11 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     const int32_t t181 = asmcgen_max_i32(t174, t180);
     const int32_t t182 = asmcgen_min_i32(p->dev_samples, t181);
     st->dev_count = t182;
+    const int32_t t19 = asmcgen_rsr32_small(in_theta, 1);
+    const int32_t t40 = asmcgen_rsr32(st->th_prev, 1);
+    const int32_t t41 = t40 - t19;
+    const int32_t t42 = asmcgen_abs32(t41);
+    const bool t45 = t42 > p->jump_max;
     if (t45) {
         const int32_t t72 = 0;
         out->torque = t72;
@@ -169,8 +169,6 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
         const int32_t t25 = t23 - t24;
         const int32_t t32 = asmcgen_rsr32(st->xi, 6);
         const int32_t t33 = asmcgen_rsr64_hi(asmcgen_lsl64((int64_t)t32, 32) + asmcgen_mul64(p->kd, t25) + asmcgen_mul64(p->kp, t21)); /* in range by construction */
-        const int32_t t58 = asmcgen_abs32(t33);
-        const bool t60 = t58 > p->torque_limit_q17;
         const int32_t t69 = (int32_t)(- (int64_t)p->torque_limit_q17); /* in range by construction */
         const int32_t t70 = asmcgen_max_i32(t33, t69);
         const int32_t t71 = asmcgen_min_i32(p->torque_limit_q17, t70);
@@ -187,6 +185,8 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
         const int32_t t144 = asmcgen_rsr32_small(t143, 2);
         const int32_t t145 = asmcgen_add_sat32(st->pf_acc, t144);
         st->pf_acc = t145;
+        const int32_t t58 = asmcgen_abs32(t33);
+        const bool t60 = t58 > p->torque_limit_q17;
         if (t60) {
             out->status = status | ASMCGEN_STATUS_SATURATED;
         } else {

@@ -125,7 +125,6 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
     const int32_t t17 = asmcgen_rsr32(st->trim, 4);
     const int32_t t18 = t16 + t17;
     out->theta_d = t18;
-    const int32_t t19 = asmcgen_rsr32_small(in_theta, 1);
     const int32_t t20 = asmcgen_rsr32_small(in_theta, 2);
     const int32_t t21 = - t20 + t16 + t17;
     out->error = t21;
@@ -134,10 +133,6 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
     const int32_t t42 = t40 - t41;
     const int32_t t43 = asmcgen_abs32(t42);
     const bool t73 = t43 > p->dev_band;
-    const int32_t t46 = asmcgen_rsr32(st->th_prev, 1);
-    const int32_t t47 = t46 - t19;
-    const int32_t t48 = asmcgen_abs32(t47);
-    const bool t51 = t48 > p->jump_max;
     const bool t52 = st->f_prev == in_force;
     st->f_prev = in_force;
     const int32_t t54 = 0;
@@ -160,6 +155,11 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
     const int32_t t187 = asmcgen_max_i32(t180, t186);
     const int32_t t188 = asmcgen_min_i32(p->dev_samples, t187);
     st->dev_count = t188;
+    const int32_t t19 = asmcgen_rsr32_small(in_theta, 1);
+    const int32_t t46 = asmcgen_rsr32(st->th_prev, 1);
+    const int32_t t47 = t46 - t19;
+    const int32_t t48 = asmcgen_abs32(t47);
+    const bool t51 = t48 > p->jump_max;
     if (t51) {
         const int32_t t78 = 0;
         out->torque = t78;
@@ -168,8 +168,6 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
         st->th_prev = in_theta;
         const int32_t t38 = asmcgen_rsr32(st->xi, 6);
         const int32_t t39 = asmcgen_rsr64_hi(asmcgen_lsl64((int64_t)t38, 32) + asmcgen_mul64(p->c0, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_mul64(p->kp, t21) + asmcgen_mul64(p->neg_kd, in_omega)); /* in range by construction */
-        const int32_t t64 = asmcgen_abs32(t39);
-        const bool t66 = t64 > p->torque_limit_q17;
         const int32_t t75 = (int32_t)(- (int64_t)p->torque_limit_q17); /* in range by construction */
         const int32_t t76 = asmcgen_max_i32(t39, t75);
         const int32_t t77 = asmcgen_min_i32(p->torque_limit_q17, t76);
@@ -186,6 +184,8 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
         const int32_t t150 = asmcgen_rsr32_small(t149, 2);
         const int32_t t151 = asmcgen_add_sat32(st->pf_acc, t150);
         st->pf_acc = t151;
+        const int32_t t64 = asmcgen_abs32(t39);
+        const bool t66 = t64 > p->torque_limit_q17;
         if (t66) {
             out->status = status | ASMCGEN_STATUS_SATURATED;
         } else {

@@ -127,7 +127,6 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
     const int32_t t17 = asmcgen_rsr32(st->trim, 4);
     const int32_t t18 = t16 + t17;
     out->theta_d = t18;
-    const int32_t t19 = asmcgen_rsr32_small(in_theta, 1);
     const int32_t t20 = asmcgen_rsr32_small(in_theta, 2);
     const int32_t t21 = - t20 + t16 + t17;
     out->error = t21;
@@ -140,10 +139,6 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
     const int32_t t47 = t45 - t46;
     const int32_t t48 = asmcgen_abs32(t47);
     const bool t77 = t48 > p->dev_band;
-    const int32_t t49 = asmcgen_rsr32(st->th_prev, 1);
-    const int32_t t50 = t49 - t19;
-    const int32_t t51 = asmcgen_abs32(t50);
-    const bool t54 = t51 > p->jump_max;
     const bool t55 = st->f_prev == in_force;
     st->f_prev = in_force;
     const int32_t t57 = 0;
@@ -166,6 +161,11 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
     const int32_t t192 = asmcgen_max_i32(t185, t191);
     const int32_t t193 = asmcgen_min_i32(p->dev_samples, t192);
     st->dev_count = t193;
+    const int32_t t19 = asmcgen_rsr32_small(in_theta, 1);
+    const int32_t t49 = asmcgen_rsr32(st->th_prev, 1);
+    const int32_t t50 = t49 - t19;
+    const int32_t t51 = asmcgen_abs32(t50);
+    const bool t54 = t51 > p->jump_max;
     if (t54) {
         const int32_t t83 = 0;
         out->torque = t83;
@@ -174,8 +174,6 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
         st->th_prev = in_theta;
         const int32_t t34 = asmcgen_sgn_i32(t28);
         const int32_t t44 = asmcgen_rsr64_hi(asmcgen_mul64(p->c0, in_omega) + asmcgen_mul64(p->c3, t21) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_lsl64(asmcgen_mulsgn64(p->k_sw, t34), 32)); /* in range by construction */
-        const int32_t t67 = asmcgen_abs32(t44);
-        const bool t70 = t67 > p->torque_limit;
         const int32_t t80 = (int32_t)(- (int64_t)p->torque_limit); /* in range by construction */
         const int32_t t81 = asmcgen_max_i32(t80, t44);
         const int32_t t82 = asmcgen_min_i32(p->torque_limit, t81);
@@ -192,6 +190,8 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
         const int32_t t155 = asmcgen_rsr32_small(t154, 2);
         const int32_t t156 = asmcgen_add_sat32(st->pf_acc, t155);
         st->pf_acc = t156;
+        const int32_t t67 = asmcgen_abs32(t44);
+        const bool t70 = t67 > p->torque_limit;
         if (t70) {
             out->status = status | ASMCGEN_STATUS_SATURATED;
         } else {

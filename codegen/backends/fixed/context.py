@@ -30,6 +30,18 @@ def _aligned32(n: Node, frac: int) -> str:
     return _rsr32(_ref(n), n.rhi, n.frac - frac)
 
 
+def _fits_up32(n: Node, frac: int) -> bool:
+    """Whether the node's value at a finer or equal frac is still an int32."""
+    k = frac - n.frac
+    return k == 0 or (k > 0 and -(2**31) <= n.rlo * 2**k and n.rhi * 2**k < 2**31)
+
+
+def _aligned_up32(n: Node, frac: int) -> str:
+    """Node value at a finer or equal frac as an int32 expression (the caller has checked that
+    it stays inside int32)."""
+    return _ref(n) if n.frac == frac else f"{_ref(n)} * {1 << (frac - n.frac)}"
+
+
 def _align64(expr: str, f_from: int, f_to: int) -> str:
     if f_from > f_to:
         return f"asmcgen_rsr64({expr}, {f_from - f_to})"
@@ -58,10 +70,12 @@ def _sum_statement(n: Node, g) -> str:
 
     wide = n.mag >= 2**31 or any(pre(a, b) >= 2**31 for _, a, b in n.terms) or any(
         b is not None and g(b).op != "sgn" and g(a).op != "sgn" for _, a, b in n.terms)
-    if (n.sat and len(n.terms) == 2 and all(s > 0 and b is None and g(a).frac == n.frac
-                                            for s, a, b in n.terms) and n.acc_frac == n.frac):
-        (_, a, _), (_, b, _) = n.terms
-        return f"const int32_t {n.id} = asmcgen_add_sat32({_ref(g(a))}, {_ref(g(b))});"
+    if (n.sat and len(n.terms) == 2 and n.acc_frac == n.frac
+            and all(s > 0 and b is None and _fits_up32(g(a), n.frac) for s, a, b in n.terms)):
+        # two int32 terms, each still an int32 once aligned (a product by 2^k that cannot
+        # overflow): the saturating sum in int32, the same value as the int64 sum saturated
+        a, b = (_aligned_up32(g(a), n.frac) for _, a, _ in n.terms)
+        return f"const int32_t {n.id} = asmcgen_add_sat32({a}, {b});"
     parts = []
     for sign, a, b in n.terms:
         na, nb = g(a), (g(b) if b is not None else None)

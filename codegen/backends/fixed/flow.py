@@ -96,7 +96,8 @@ def _schedule(statements: Sequence[tuple[str, Node]], texts: Sequence[str], item
               stores_last: bool) -> list[str]:
     """The block's statements and stores in an order that keeps few values live: a greedy
     list schedule (each next the ready one that ends the most live ranges for the fewest it
-    starts, the program order on a tie), under the dependences: a statement after what it
+    starts, the program order on a tie; what only the blocks below read, such as the gate
+    and its operands, after everything else), under the dependences: a statement after what it
     reads, a store after its value and after every read of the present state it overwrites
     (every state store last when a state takes another's present value: ``stores_last``)."""
     # a literal is written just before its first reader (no register to keep before)
@@ -114,6 +115,16 @@ def _schedule(statements: Sequence[tuple[str, Node]], texts: Sequence[str], item
     for op in ops:
         for u in set(uses(op)):
             remaining[u] = remaining.get(u, 0) + 1
+    # what the block's stores and outputs read, directly or not; the rest only the blocks
+    # below read (a gate and what leads to it): written last, when nothing else is left
+    deps_of = {name: _deps(n) for name, n in statements}
+    serves: set[str] = set()
+    todo = [d for op in ops if op[0] == "item" for d in op[2]]
+    while todo:
+        d = todo.pop()
+        if d in deps_of and d not in serves:
+            serves.add(d)
+            todo += deps_of[d]
     done_stmt: set[int] = set()
     done_names: set[str] = set()
     order: list[str] = []
@@ -141,7 +152,8 @@ def _schedule(statements: Sequence[tuple[str, Node]], texts: Sequence[str], item
         kind, i, _, name = op
         ends = sum(1 for u in set(uses(op)) if remaining[u] == 1 and u not in live_out)
         starts = 1 if kind == "stmt" and name not in constants else 0
-        return (ends - starts, kind == "item", -i if kind == "stmt" else 0)
+        return (kind == "item" or name in serves, ends - starts, kind == "item",
+                -i if kind == "stmt" else 0)
 
     while pending:
         cands = [op for op in pending if ready(op)]
