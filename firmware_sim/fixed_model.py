@@ -60,78 +60,7 @@ class FixedModel:
         self._inputs = {i["name"]: i for i in prog.inputs}
 
     def _eval(self, nodes: list[Node], raw_inputs: Mapping[str, int]) -> tuple[dict, int]:
-        v: dict[str, object] = {}
-        status = 0
-        frac = {}
-        near = False
-        for n in nodes:
-            op = n.op
-            if op == "param":  # a field of the params struct (self.params), or a literal; a
-                # 16-bit coefficient: its low 16 bits, signed (as the C reads it)
-                raw = self.params[n.id[3:]] if n.id.startswith("p->") else n.raw
-                v[n.id] = ((raw & 0xFFFF) ^ 0x8000) - 0x8000 if n.coef16 else raw
-            elif op == "input":
-                i = self._inputs[n.name]
-                x = raw_inputs[n.name]
-                c = min(max(x, i["lo_raw"]), i["hi_raw"])
-                if c != x:
-                    status |= STATUS_INPUT_RANGE
-                v[n.id] = c
-            elif op == "state":
-                v[n.id] = self.state[n.name]
-            elif op == "sum":
-                acc = 0
-                for sign, a, b in n.terms:
-                    if b is None:
-                        t, f = v[a], frac[a]
-                    else:
-                        t, f = v[a] * v[b], frac[a] + frac[b]
-                    acc += sign * align(t, f, n.acc_frac)
-                r = align(acc, n.acc_frac, n.frac)
-                if not n.sat and not INT32_MIN <= r <= INT32_MAX:
-                    raise AssertionError(f"{n.id}: sum outside int32 without saturation")
-                v[n.id] = sat32(r)
-            elif op == "convert":
-                (a,) = n.args
-                v[n.id] = sat32(align(v[a], frac[a], n.frac))
-            elif op in ("min", "max"):
-                a, b = (align(v[x], frac[x], n.frac) for x in n.args)
-                v[n.id] = min(a, b) if op == "min" else max(a, b)
-            elif op == "abs":
-                (a,) = n.args
-                v[n.id] = INT32_MAX if v[a] == INT32_MIN else abs(v[a])
-            elif op == "sgn":
-                (a,) = n.args
-                x = v[a]
-                v[n.id] = (x > 0) - (x < 0)
-                near |= abs(x) / 2.0 ** frac[a] <= n.threshold
-            elif op == "gt":
-                a, b = (align(v[x], frac[x], n.acc_frac) for x in n.args)
-                v[n.id] = a > b
-                diff = abs(v[n.args[0]] / 2.0 ** frac[n.args[0]] - v[n.args[1]] / 2.0 ** frac[n.args[1]])
-                near |= diff <= n.threshold
-            elif op == "eq":
-                a, b = (align(v[x], frac[x], n.acc_frac) for x in n.args)
-                v[n.id] = a == b
-                diff = abs(v[n.args[0]] / 2.0 ** frac[n.args[0]] - v[n.args[1]] / 2.0 ** frac[n.args[1]])
-                near |= diff <= n.threshold
-            elif op == "and":
-                v[n.id] = all(v[x] for x in n.args)
-            elif op == "or":
-                v[n.id] = any(v[x] for x in n.args)
-            elif op == "not":
-                v[n.id] = not v[n.args[0]]
-            elif op == "select":
-                c, a, b = n.args
-                pick = a if v[c] else b
-                v[n.id] = align(v[pick], frac[pick], n.frac)
-            else:
-                raise ValueError(f"unknown operation {op}")
-            frac[n.id] = n.frac
-            if n.frac is not None and not n.rlo <= v[n.id] <= n.rhi:
-                # the generator's raw range (for any state bit pattern) is what its no-overflow
-                # and no-saturation proofs rest on: a value outside it is a generator bug
-                raise AssertionError(f"{n.id} = {v[n.id]} outside its raw range [{n.rlo}, {n.rhi}]")
+        v, status, near = _compiled(nodes, self._inputs)(self.params, self.state, raw_inputs)
         self.near_switch = near
         return v, status
 
@@ -176,3 +105,119 @@ class FixedModel:
         for s in self.prog.states:
             self.state[s["name"]] = to_raw(state[s["name"]], s["frac"])
         self.ready = True
+
+
+# -- the program as straight-line Python -------------------------------------------------
+# Every node's operation, written once as Python source with its fractional bits, shifts and
+# raw range as literals, and exec'd once per node list: the same integer semantics as stepping
+# the nodes one by one (sat32, rshift_round, align above), without looking each node up per
+# step. The params and the state are read at call time (a test or a commissioning step may
+# change them); the inputs' clamps are the program's.
+
+_COMPILED: dict[int, tuple[list[Node], object]] = {}
+
+
+def _compiled(nodes: list[Node], inputs: Mapping[str, dict]):
+    hit = _COMPILED.get(id(nodes))
+    if hit is None or hit[0] is not nodes:
+        hit = _COMPILED[id(nodes)] = (nodes, _compile(nodes, inputs))
+    return hit[1]
+
+
+def _align_src(x: str, f_from: int | None, f_to: int | None) -> str:
+    if f_from is None or f_to is None:
+        return f"align({x}, {f_from!r}, {f_to!r})"
+    if f_from > f_to:
+        s = f_from - f_to
+        return f"(({x} + {1 << (s - 1)}) >> {s})"
+    return f"({x} << {f_to - f_from})"
+
+
+def _sat_src(out: str, r: str) -> list[str]:
+    return [f"{out} = INT32_MAX if {r} > INT32_MAX else (INT32_MIN if {r} < INT32_MIN else {r})"]
+
+
+def _compile(nodes: list[Node], inputs: Mapping[str, dict]):
+    var: dict[str, str] = {}
+    frac: dict[str, int | None] = {}
+    consts: dict[str, object] = {}
+
+    def const(value: object) -> str:
+        name = f"K{len(consts)}"
+        consts[name] = value
+        return name
+
+    def scaled(x: str) -> str:  # the physical value of node x, as _eval computed it
+        return f"{var[x]} / {const(2.0 ** frac[x])}"
+
+    body: list[str] = []
+    for k, n in enumerate(nodes):
+        out = f"v{k}"
+        op = n.op
+        if op == "param":
+            raw = f"params[{n.id[3:]!r}]" if n.id.startswith("p->") else repr(n.raw)
+            body.append(f"{out} = (({raw} & 0xFFFF) ^ 0x8000) - 0x8000" if n.coef16
+                        else f"{out} = {raw}")
+        elif op == "input":
+            i = inputs[n.name]
+            body += [f"x = raw_inputs[{n.name!r}]",
+                     f"{out} = min(max(x, {i['lo_raw']!r}), {i['hi_raw']!r})",
+                     f"if {out} != x:", f"    status |= {STATUS_INPUT_RANGE!r}"]
+        elif op == "state":
+            body.append(f"{out} = state[{n.name!r}]")
+        elif op == "sum":
+            terms = []
+            for sign, a, b in n.terms:
+                if b is None:
+                    t = _align_src(var[a], frac[a], n.acc_frac)
+                else:
+                    t = _align_src(f"{var[a]} * {var[b]}", frac[a] + frac[b], n.acc_frac)
+                terms.append(f"{sign!r} * {t}")
+            body.append(f"r = {_align_src('(' + (' + '.join(terms) or '0') + ')', n.acc_frac, n.frac)}")
+            if not n.sat:
+                body += ["if not INT32_MIN <= r <= INT32_MAX:",
+                         f"    raise AssertionError({n.id + ': sum outside int32 without saturation'!r})"]
+            body += _sat_src(out, "r")
+        elif op == "convert":
+            (a,) = n.args
+            body.append(f"r = {_align_src(var[a], frac[a], n.frac)}")
+            body += _sat_src(out, "r")
+        elif op in ("min", "max"):
+            a, b = (_align_src(var[x], frac[x], n.frac) for x in n.args)
+            body.append(f"{out} = {op}({a}, {b})")
+        elif op == "abs":
+            (a,) = n.args
+            body.append(f"{out} = INT32_MAX if {var[a]} == INT32_MIN else abs({var[a]})")
+        elif op == "sgn":
+            (a,) = n.args
+            x = var[a]
+            body += [f"{out} = ({x} > 0) - ({x} < 0)",
+                     f"near |= abs({x}) / {const(2.0 ** frac[a])} <= {const(n.threshold)}"]
+        elif op in ("gt", "eq"):
+            a, b = (_align_src(var[x], frac[x], n.acc_frac) for x in n.args)
+            rel = ">" if op == "gt" else "=="
+            body += [f"{out} = {a} {rel} {b}",
+                     f"near |= abs({scaled(n.args[0])} - {scaled(n.args[1])}) <= {const(n.threshold)}"]
+        elif op in ("and", "or"):
+            fn = "all" if op == "and" else "any"
+            body.append(f"{out} = {fn}(({''.join(var[x] + ', ' for x in n.args)}))")
+        elif op == "not":
+            body.append(f"{out} = not {var[n.args[0]]}")
+        elif op == "select":
+            c, a, b = n.args
+            body.append(f"{out} = {_align_src(var[a], frac[a], n.frac)} if {var[c]} "
+                        f"else {_align_src(var[b], frac[b], n.frac)}")
+        else:
+            body.append(f"raise ValueError({'unknown operation ' + str(op)!r})")
+            break
+        var[n.id], frac[n.id] = out, n.frac
+        if n.frac is not None:
+            body += [f"if not {n.rlo!r} <= {out} <= {n.rhi!r}:",
+                     f"    raise AssertionError(f{n.id + ' = {' + out + '} outside its raw range [' + str(n.rlo) + ', ' + str(n.rhi) + ']'!r})"]
+    values = ", ".join(f"{nid!r}: {name}" for nid, name in var.items())
+    src = ("def run(params, state, raw_inputs):\n    status = 0\n    near = False\n"
+           + "".join(f"    {line}\n" for line in body)
+           + f"    return {{{values}}}, status, near\n")
+    env = {"INT32_MAX": INT32_MAX, "INT32_MIN": INT32_MIN, "align": align, **consts}
+    exec(compile(src, "<fixed program>", "exec"), env)
+    return env["run"]
