@@ -227,6 +227,12 @@ class Float32Backend(FloatBackend):
         return np.format_float_scientific(f, unique=True, trim="0")
 
     def to_type(self, value: float) -> float:
+        v = float(value)
+        if v == v:  # the C cast (float)v, as numpy's float32(v) does, without its error state
+            try:
+                return _F32.unpack(_F32.pack(v))[0]
+            except OverflowError:  # beyond FLT_MAX: rounds to an infinity
+                pass
         import numpy as np
 
         with np.errstate(over="ignore"):
@@ -263,6 +269,9 @@ class Float64Backend(FloatBackend):
 
     def to_type(self, value: float) -> float:
         return float(value)
+
+
+_F32 = struct.Struct("<f")
 
 
 def _hex(value: int, width: int) -> str:
