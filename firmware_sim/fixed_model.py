@@ -1,7 +1,7 @@
 """Bit-exact Python model of a fixed-point controller (Python integers).
 
 It executes the integer program of ``codegen.backends.fixed`` with the operation semantics
-written out here in Python; the generated C implements the same semantics with its own
+written out here in Python (each node list compiled once into a Python function, ``_compile``); the generated C implements the same semantics with its own
 helpers (``asmcgen_fixed.h``), and the tests hold the two against each other bit for bit.
 Users can study quantisation in simulation with it: ``asmcgen simulate --impl fixed``.
 """
