@@ -62,12 +62,12 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 import sympy as sp
-from sympy.printing.numpy import NumPyPrinter
 
 from codegen import controllers as registry
 from codegen.controllers import ControllerError, common
 from codegen.derive_control import common_values, param_values, plant_values, system_for
-from codegen.discrete import METHODS, ContinuousLaw, DiscreteSystem, next_states, state_blocks
+from codegen.discrete import (METHODS, ContinuousLaw, DiscreteSystem, next_states, numpy_function,
+                              state_blocks)
 from codegen.params import ConfigError, Params, schema
 
 POLE_MARGIN = 1e-6  # every discrete pole: |z| <= 1 - POLE_MARGIN
@@ -277,11 +277,7 @@ def _lambdified(expr) -> tuple[tuple[str, ...], Callable]:
     """One expression (or matrix) as a numpy function of its symbols, by name (printed once:
     the prefilter's poles and matrices are the same in every law)."""
     names = tuple(sorted(s.name for s in expr.free_symbols))
-    # numpy's printer and numpy itself as the namespace: the code names numpy.sqrt etc.,
-    # and "from numpy import *" (lambdify's "numpy") would load all of numpy's submodules
-    return names, sp.lambdify([_real(n) for n in names], expr, [{"numpy": np}],
-                              printer=NumPyPrinter({"fully_qualified_modules": True}),
-                              docstring_limit=0)
+    return names, numpy_function([_real(n) for n in names], expr)
 
 
 def _numeric(args: tuple[str, ...], exprs: list) -> Callable:

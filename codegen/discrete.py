@@ -32,7 +32,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
-from typing import Callable, Mapping
+from typing import Callable, Mapping, Sequence
 
 import sympy as sp
 from sympy.printing.pycode import PythonCodePrinter
@@ -154,6 +154,17 @@ def _compile(assignments, known: Mapping[str, float]) -> Callable[..., dict[str,
     scope = {"math": math, "known": dict(known)}
     exec(compile("\n".join(lines), "<discrete step>", "exec"), scope)  # noqa: S102
     return scope["run"]
+
+
+def numpy_function(args: Sequence[sp.Symbol], expr) -> Callable:
+    """``expr`` as a numpy function of ``args``: numpy's printer and numpy itself as the
+    namespace (the code names numpy.sqrt etc., the functions lambdify's "numpy" calls),
+    since "from numpy import *" (lambdify's "numpy") would load all of numpy's submodules."""
+    import numpy as np
+    from sympy.printing.numpy import NumPyPrinter
+
+    return sp.lambdify(list(args), expr, [{"numpy": np}],
+                       printer=NumPyPrinter({"fully_qualified_modules": True}), docstring_limit=0)
 
 
 def selected_symbols(expr: sp.Basic) -> set[str] | None:

@@ -31,7 +31,7 @@ import sympy as sp
 from codegen import controllers
 from codegen.backends.fixed.intervals import Interval
 from codegen.derive_control import param_values, plant_values
-from codegen.discrete import DiscreteSystem
+from codegen.discrete import DiscreteSystem, numpy_function
 from codegen.params import Params, tuning_ranges
 
 # The shared keys [tuning] may name and the law parameter each sets.
@@ -135,7 +135,7 @@ def _span(expr: sp.Expr, tunables: Sequence[Tunable]) -> Interval:
         axes = [np.linspace(t.lo, t.hi, n) for t in tun]
         axes = [np.unique(np.append(a, t.nominal)) for a, t in zip(axes, tun)]
         grid = np.meshgrid(*axes, indexing="ij")
-        f = sp.lambdify([t.symbol for t in tun], expr, "numpy")
+        f = numpy_function([t.symbol for t in tun], expr)
         with np.errstate(all="ignore"):
             vals = np.broadcast_to(np.asarray(f(*grid), dtype=float), grid[0].shape)
         vals = vals[np.isfinite(vals)]
