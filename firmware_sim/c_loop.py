@@ -36,7 +36,8 @@ from codegen.derive_plant import F_pn, derive_plant, f
 from codegen import controllers as registry
 from codegen.params import Params
 from codegen.backends import get_backend
-from firmware_sim.cbuild import DEFAULT_CACHE, HOST_CFLAGS, cached_drop
+from codegen.files import atomic_write
+from firmware_sim.cbuild import DEFAULT_CACHE, HOST_CFLAGS, cached_drop, compile_into
 from firmware_sim.scenarios import Scenario, build_scenario
 
 PLANT_FIELDS = ("inv_inertia", "damping", "r", "fc", "inv_vs", "kc", "cc", "inv_tau", "tmax",
@@ -201,13 +202,13 @@ def build_module(stem: str, src: str, cdef: str, drop: Path | None, controllers:
     if not so:
         ffi = cffi.FFI()
         ffi.cdef(cdef)
-        (outdir / f"{stem}.h").write_text(cdef)
-        (outdir / f"{stem}.c").write_text(src)
+        atomic_write(outdir / f"{stem}.h", cdef.encode())  # same bytes from any process
+        atomic_write(outdir / f"{stem}.c", src.encode())
         ffi.set_source(modname, f'#include "{stem}.h"\n', sources=[str(outdir / f"{stem}.c")]
                        + [str(drop / f"{c}.c") for c in controllers],
                        include_dirs=[*([str(drop)] if drop else []), str(outdir)],
                        extra_compile_args=list(cflags), libraries=list(libraries))
-        so = [Path(ffi.compile(tmpdir=str(outdir)))]
+        so = [compile_into(ffi, outdir)]
     spec = importlib.util.spec_from_file_location(modname, so[0])
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

@@ -72,6 +72,19 @@ def cdef_from_manifest(man: Mapping[str, Any]) -> str:
     return "".join(lines)
 
 
+def compile_into(ffi: Any, outdir: Path, **kwargs: Any) -> Path:
+    """Compile ``ffi``'s extension in a private folder under ``outdir`` and move it into
+    ``outdir`` in one rename: the cache is shared by every process of the user (test runs,
+    study workers), and one that finds the extension there must find it whole."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(dir=outdir, prefix=".build-") as tmp:
+        so = Path(ffi.compile(tmpdir=tmp, **kwargs))
+        final = outdir / so.name
+        os.replace(so, final)
+    return final
+
+
 def build(drop: Path | str, cache: Path | None = None, with_selftest: bool = True) -> ModuleType:
     """Compile the drop into a Python extension and import it (cached)."""
     import cffi
@@ -94,8 +107,7 @@ def build(drop: Path | str, cache: Path | None = None, with_selftest: bool = Tru
             sources += [str(drop / s) for s in man["selftest_sources"]]
         ffi.set_source(modname, headers, sources=sources, include_dirs=[str(drop)],
                        extra_compile_args=list(HOST_CFLAGS))
-        so = ffi.compile(tmpdir=str(outdir), verbose=False)
-        existing = [Path(so)]
+        existing = [compile_into(ffi, outdir, verbose=False)]
     spec = importlib.util.spec_from_file_location(modname, existing[0])
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
