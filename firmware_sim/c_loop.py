@@ -19,10 +19,8 @@ struct-of-arrays form).
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import math
 import platform
-import sys
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,7 +35,7 @@ from codegen import controllers as registry
 from codegen.params import Params
 from codegen.backends import get_backend
 from codegen.files import atomic_write
-from firmware_sim.cbuild import DEFAULT_CACHE, HOST_CFLAGS, cached_drop, compile_into
+from firmware_sim.cbuild import DEFAULT_CACHE, HOST_CFLAGS, cached_drop, cached_extension
 from firmware_sim.scenarios import Scenario, build_scenario
 
 PLANT_FIELDS = ("inv_inertia", "damping", "r", "fc", "inv_vs", "kc", "cc", "inv_tau", "tmax",
@@ -190,17 +188,10 @@ def build_module(stem: str, src: str, cdef: str, drop: Path | None, controllers:
     """The cffi module of a C loop (``stem``.c = ``src``, ``stem``.h = ``cdef``) with the drop's
     controllers (``drop`` None: no drop), compiled with ``cflags`` and linked with
     ``libraries``; cached by a hash of all of them (build cache), loaded once per process."""
-    import cffi
-
     key = "\0".join([src, str(drop), *cflags, *libraries])
     modname = f"_asmcgen_{stem}_{hashlib.sha256(key.encode()).hexdigest()[:16]}"
-    if modname in sys.modules:
-        return sys.modules[modname]
-    outdir = DEFAULT_CACHE / modname
-    outdir.mkdir(parents=True, exist_ok=True)
-    so = sorted(outdir.glob(f"{modname}*.so"))
-    if not so:
-        ffi = cffi.FFI()
+
+    def configure(ffi, outdir):
         ffi.cdef(cdef)
         atomic_write(outdir / f"{stem}.h", cdef.encode())  # same bytes from any process
         atomic_write(outdir / f"{stem}.c", src.encode())
@@ -208,12 +199,8 @@ def build_module(stem: str, src: str, cdef: str, drop: Path | None, controllers:
                        + [str(drop / f"{c}.c") for c in controllers],
                        include_dirs=[*([str(drop)] if drop else []), str(outdir)],
                        extra_compile_args=list(cflags), libraries=list(libraries))
-        so = [compile_into(ffi, outdir)]
-    spec = importlib.util.spec_from_file_location(modname, so[0])
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    sys.modules[modname] = mod
-    return mod
+
+    return cached_extension(modname, DEFAULT_CACHE / modname, configure)
 
 
 class CLoop:

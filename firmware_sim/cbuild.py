@@ -14,7 +14,7 @@ import os
 import sys
 from pathlib import Path
 from types import ModuleType
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 from codegen.generate import controller_files, inputs_sha256, render_drop, write_drop
 from firmware_sim.drops import drop_context
@@ -72,34 +72,44 @@ def cdef_from_manifest(man: Mapping[str, Any]) -> str:
     return "".join(lines)
 
 
-def compile_into(ffi: Any, outdir: Path, **kwargs: Any) -> Path:
-    """Compile ``ffi``'s extension in a private folder under ``outdir`` and move it into
-    ``outdir`` in one rename: the cache is shared by every process of the user (test runs,
-    study workers), and one that finds the extension there must find it whole."""
+def cached_extension(modname: str, outdir: Path, configure: Callable[[Any, Path], None],
+                     **compile_args: Any) -> ModuleType:
+    """The cffi extension ``modname`` from the build cache folder ``outdir``, built first if it
+    is not there (``configure(ffi, outdir)`` gives its cdef and sources), loaded once per
+    process. It is compiled in a private folder and moved into ``outdir`` in one rename: the
+    cache is shared by every process of the user (test runs, study workers), and one that
+    finds the extension there must find it whole."""
     import tempfile
 
-    with tempfile.TemporaryDirectory(dir=outdir, prefix=".build-") as tmp:
-        so = Path(ffi.compile(tmpdir=tmp, **kwargs))
-        final = outdir / so.name
-        os.replace(so, final)
-    return final
+    import cffi
+
+    if modname in sys.modules:
+        return sys.modules[modname]
+    outdir.mkdir(parents=True, exist_ok=True)
+    existing = sorted(outdir.glob(f"{modname}*.so"))
+    if existing:
+        so = existing[0]
+    else:
+        ffi = cffi.FFI()
+        configure(ffi, outdir)
+        with tempfile.TemporaryDirectory(dir=outdir, prefix=".build-") as tmp:
+            built = Path(ffi.compile(tmpdir=tmp, **compile_args))
+            so = outdir / built.name
+            os.replace(built, so)
+    spec = importlib.util.spec_from_file_location(modname, so)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    sys.modules[modname] = mod
+    return mod
 
 
 def build(drop: Path | str, cache: Path | None = None, with_selftest: bool = True) -> ModuleType:
     """Compile the drop into a Python extension and import it (cached)."""
-    import cffi
-
     drop = Path(drop).resolve()
     man = json.loads((drop / "manifest.json").read_text())
-    digest = drop_digest(drop)[:16]
-    modname = f"_asmcgen_{man['numeric']}_{digest}"
-    if modname in sys.modules:
-        return sys.modules[modname]
-    outdir = Path(cache or DEFAULT_CACHE) / modname
-    outdir.mkdir(parents=True, exist_ok=True)
-    existing = sorted(outdir.glob(f"{modname}*.so"))
-    if not existing:
-        ffi = cffi.FFI()
+    modname = f"_asmcgen_{man['numeric']}_{drop_digest(drop)[:16]}"
+
+    def configure(ffi, _outdir):
         ffi.cdef(cdef_from_manifest(man))
         headers = "".join(f'#include "{h}"\n' for h in man["headers"] if not h.endswith("_vectors.h"))
         sources = [str(drop / s) for s in man["sources"] + man.get("params_sources", [])]
@@ -107,12 +117,10 @@ def build(drop: Path | str, cache: Path | None = None, with_selftest: bool = Tru
             sources += [str(drop / s) for s in man["selftest_sources"]]
         ffi.set_source(modname, headers, sources=sources, include_dirs=[str(drop)],
                        extra_compile_args=list(HOST_CFLAGS))
-        existing = [compile_into(ffi, outdir, verbose=False)]
-    spec = importlib.util.spec_from_file_location(modname, existing[0])
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+
+    mod = cached_extension(modname, Path(cache or DEFAULT_CACHE) / modname, configure,
+                           verbose=False)
     mod.manifest = man
-    sys.modules[modname] = mod
     return mod
 
 
