@@ -228,7 +228,8 @@ def batch_rhs() -> dict[str, Any]:
 def batch_cflags() -> tuple[str, ...]:
     """The batch loop's compiler flags: the scalar loop's, and what lets the lane loops
     vectorise without changing a value (``-O3``: about 7 % faster than ``-O2`` here)."""
-    return (*loop_cflags(), "-fno-trapping-math", "-fopenmp-simd", "-O3")
+    return (*loop_cflags(), "-fno-trapping-math", "-fopenmp-simd", "-O3",
+            "-fno-semantic-interposition")
 
 
 def batch_context(numeric: str, controllers, param_fields) -> dict[str, Any]:
@@ -264,7 +265,7 @@ class BatchLoop:
         ctx = batch_context(loop.numeric, controllers, loop.param_fields)
         src, cdef = loop_sources_of(BATCH_TEMPLATES, ctx)
         drop = cached_drop(loop.params, loop.numeric, controllers)
-        self.mod = build_module("batch", src, cdef, drop, controllers, self.cflags)
+        self.mod = build_module("batch", src, cdef, drop, (), self.cflags)  # the drop's .c included
 
     def run(self, controller: str, runs: Sequence[Mapping[str, Any]],
             substeps: int | None = None) -> list[dict[str, np.ndarray]]:
