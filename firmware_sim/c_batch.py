@@ -4,10 +4,13 @@ compiler vectorises (``CLoop.run`` is the scalar loop it must agree with).
 The runs of one call share the controller, the sample time, the number of samples and the
 RK4 sub-steps; each brings its own plant, disturbances, controller parameters, noise, delay
 and encoder scale (``CLoop.prepare``). The C (``templates/c_loop/batch.c.j2``) takes blocks of
-``WIDTH`` runs (lanes): at each sample every lane's contact force, sensors and controller step
-as in the scalar loop (one controller instance per lane), then the plant's RK4 sub-steps for
-the whole block, each statement a loop over the lanes. The plant's right-hand side is the
-same SymPy expression as the scalar loop's, printed so that it vectorises:
+``WIDTH`` runs (lanes): at each sample the contact force and the sensors of the whole block
+(lane loops; ``sense()`` of ``sample.c.j2``, which the scalar loop's ``sample()`` uses too),
+each lane's controller step as in the scalar loop (``control()``; one controller instance per
+lane; the drop's sources are compiled in the same unit, so that the step is inlined), the
+drive's commands (a lane loop), then the plant's RK4 sub-steps for the whole block, each
+statement a loop over the lanes. The plant's right-hand side is the same SymPy expression as
+the scalar loop's, printed so that it vectorises:
 
 - each call of an elementary function (``tanh``, ``exp``, ``sin`` ...) is taken out of its
   ternary and computed for all lanes in a loop of its own; the call is skipped for a block
@@ -227,7 +230,9 @@ def batch_rhs() -> dict[str, Any]:
 
 def batch_cflags() -> tuple[str, ...]:
     """The batch loop's compiler flags: the scalar loop's, and what lets the lane loops
-    vectorise without changing a value (``-O3``: about 7 % faster than ``-O2`` here)."""
+    vectorise and the step inline without changing a value (``-O3``: about 7 % faster than
+    ``-O2`` here; ``-fno-semantic-interposition``: the drop's step, an exported function of
+    the module, may be inlined)."""
     return (*loop_cflags(), "-fno-trapping-math", "-fopenmp-simd", "-O3",
             "-fno-semantic-interposition")
 

@@ -175,3 +175,31 @@ def test_bad_runs_are_refused(base):
     with pytest.raises(ValueError, match="encoder_scale"):
         batch.run("pid", [{"scenario": "paper-step", "encoder_scale": -1.0}])
     assert batch.run("pid", []) == []
+
+
+def test_the_sample_level_lane_loops_are_the_scalar_loop(base):
+    """The per-sample lane loops (contact force, encoder and speed estimate, the drive's
+    command): a block mixing a torque quantum, a current loop without lag (the torque follows
+    the command at once), a surface term, a 0.3 N noise and another encoder scale, with a
+    last block of padding lanes; forces, torques and status bits bit for bit."""
+    from dataclasses import replace
+
+    from firmware_sim.scenarios import build_scenario
+
+    loop = loop_for(base, 1)
+    batch = BatchLoop(loop)
+    sc = build_scenario("paper-step", loop.params)
+    lagless = replace(sc, plant=replace(sc.plant, current_loop_tau_s=0.0))
+    quantised = replace(sc, torque_quantum_nm=16.0 / 4096)
+    both = replace(lagless, torque_quantum_nm=16.0 / 4096, command_delay_samples=2)
+    wavy = replace(sc, disturbances=replace(sc.disturbances, waviness_amplitude_m=2e-6,
+                                            feed_speed_m_s=0.2))
+    kinds = [sc, lagless, quantised, both, wavy]
+    runs = [{"scenario": kinds[i % len(kinds)], "seed": i, "encoder_scale": 1.0 + 0.5 * (i % 3),
+             "noise_scale": 1.0 + (i % 2)} for i in range(WIDTH + 3)]
+    for c in ("pid", "asmc_dob"):
+        for kw, b in zip(runs, batch.run(c, runs)):
+            s = loop.run(controller=c, **kw)
+            assert np.array_equal(s["force"], b["force"]), (c, kw)
+            assert np.array_equal(s["torque"], b["torque"]), (c, kw)
+            assert np.array_equal(s["status"], b["status"]), (c, kw)
