@@ -31,6 +31,12 @@ lets the compiler compute both arms of a select (it changes no value); both loop
 for the host's vector ISA (``c_loop.host_isa_flags``: AVX2 and FMA where the CPU has them,
 FMA used only where elem.c.j2 writes it). Elsewhere the same C vectorises for the target's
 own vectors (or not at all), the two loops again alike.
+
+Why bit for bit and not merely close: the loop quantises (the encoder count, the torque
+quantum, the sliding-mode switch), so a difference of one ulp in the plant becomes, in some
+runs, one encoder count and about 0.01 N (measured: every tanh and exp of the batch loop
+scaled by 1 + 2^-52 moved one run of 208 by 0.011 N; 5 RK4 sub-steps instead of 10 moved
+runs by up to 2.9 N). A tolerance such as 1e-6 N holds only for the same bits.
 """
 from __future__ import annotations
 
