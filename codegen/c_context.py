@@ -138,8 +138,9 @@ def controller_context(system: DiscreteSystem, param_values: Mapping[str, float]
     body = " ".join(l["expr"] for l in locals_) + " " + " ".join(r["expr"] for r in reset)
     # min and max also clamp the inputs in reset
     step_exprs = {sym.name: e for sym, e in system.step}
-    helpers = sorted({h for h in ("abs", "min", "max", "sgn", "mulsgn") if f"{name}_{h}(" in body}
-                     | {"min", "max"})
+    helpers = {h for h in ("abs", "min", "max", "sgn", "mulsgn", "clamp") if f"{name}_{h}(" in body}
+    # the clamp helper is written with abs, min and max
+    helpers = sorted(helpers | {"min", "max"} | ({"abs"} if "clamp" in helpers else set()))
 
     def strip(n: str) -> str:
         return n[2:] if n.startswith("y_") else n

@@ -76,7 +76,28 @@ class ControllerPrinter(C99CodePrinter):
             text = f"{self.helper}_{name}({text}, {self._print(a)})"
         return text
 
+    # The symmetric clamp Min(Max(u, -L), L), when it prints as min(L, max(-L, u)), calls
+    # <prefix>_clamp(u, L) instead: one test |u| > L in the common case, the two comparisons
+    # only when it holds. The helper's comment in the template says why its value is that of
+    # min(L, max(-L, u)) for every u and L; another nesting (the order of the printed
+    # arguments) is printed as it is, since min and max are not symmetric in a NaN.
+    clamp_helper = True
+
+    def _clamp(self, expr):
+        if not (self.clamp_helper and isinstance(expr, sp.Min) and len(expr.args) == 2):
+            return None
+        lim, inner = sorted(expr.args, key=sp.default_sort_key)
+        if not (isinstance(inner, sp.Max) and len(inner.args) == 2):
+            return None
+        neg, u = sorted(inner.args, key=sp.default_sort_key)
+        if sp.expand(neg + lim) != 0:
+            return None
+        return f"{self.helper}_clamp({self._print(u)}, {self._print(lim)})"
+
     def _print_Min(self, expr):
+        clamp = self._clamp(expr)
+        if clamp is not None:
+            return clamp
         return self._nested("min", expr.args)
 
     def _print_Max(self, expr):
@@ -106,6 +127,8 @@ class CommissioningPrinter(ControllerPrinter):
     """Prints the coefficient expressions of ``<c>_params_compute()`` (run at commissioning,
     not in the step): the same printer, in double, with divisions (rationals and negative
     integer powers) allowed."""
+
+    clamp_helper = False  # the step's helpers are not in the parameters' file
 
     def _print_Rational(self, expr):
         return f"({self.literal(float(expr.p))} / {self.literal(float(expr.q))})"

@@ -101,10 +101,12 @@ def test_supervisor_decision_taken_once(drops, numeric):
     step = _step_text(drops[numeric], "asmc_dob")
     enc, sat = (("y_encoder_fault", "y_saturated") if numeric != "fixed" else
                 re.findall(r"if \((t\d+)\) \{", step)[:2])
-    assert len(re.findall(rf"if \({enc}\) \{{", step)) == 1
-    assert len(re.findall(rf"if \({sat}\) \{{", step)) == 1
+    # the float step wraps a gate in its layout hint, ASMC_DOB_RARE(gate)
+    gate = r"if \((?:ASMC_DOB_RARE\()?{}\)?\) \{{"
+    assert len(re.findall(gate.format(enc), step)) == 1
+    assert len(re.findall(gate.format(sat), step)) == 1
     assert not re.search(rf"\b({enc}|{sat})\b *\?", step)
-    hold = step[step.index(f"if ({enc}) {{"):step.index("} else {")]
+    hold = step[re.search(gate.format(enc), step).start():step.index("} else {")]
     stored = set(re.findall(r"st->(\w+) = ", hold))
     assert stored <= {"f_prev", "anchor", "dev_count"}  # the supervisor's own registers
 

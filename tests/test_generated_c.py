@@ -454,3 +454,71 @@ def test_drop_readme_carries_the_measured_cost(drops, params):
         assert len(chosen) == len([r for r in rows if r["chosen"] == "yes"])  # one level each
         assert chosen == {(r["core"], r["controller"]) for r in rows}
     assert "Generate with `asmcgen generate --cost" in (drops["float64"] / "README.md").read_text()
+
+
+def test_symmetric_clamp_helper_prints_only_its_own_nesting():
+    """Issue 13: Min(Max(u, -L), L) prints as <c>_clamp(u, L) only when it would print as
+    min(L, max(-L, u)) (the nesting the helper is exact for); a clamp that is not symmetric
+    prints as before."""
+    import sympy as sp
+
+    from codegen.c_printer import CommissioningPrinter
+
+    backend = get_backend("float32")
+    u, lim, other = sp.symbols("u L M", real=True)
+    syms = {"u": "u", "L": "p->L", "M": "p->M"}
+    pr = backend.printer(syms, "x")
+    assert pr.doprint(sp.Min(sp.Max(u, -lim), lim)) == "x_clamp(u, p->L)"
+    assert pr.doprint(sp.Min(sp.Max(u, -other), lim)).startswith("x_min(")
+    assert pr.doprint(sp.Min(sp.Max(u, -sp.Float(2.0)), sp.Float(2.0))) == "x_clamp(u, 2.0f)"
+    assert "clamp" not in CommissioningPrinter(backend, syms, "x").doprint(
+        sp.Min(sp.Max(u, -lim), lim))
+
+
+@pytest.mark.parametrize("opt", ["-O0", "-O2"])
+def test_symmetric_clamp_helper_is_the_clamp_bit_for_bit(drops, tmp_path, opt):
+    """Issue 13: <c>_clamp(u, l), one comparison in the common case, gives the bits of
+    min(l, max(-l, u)) for every pair of special and edge values (signed zeros, NaN, the
+    infinities, subnormals, +-l and their neighbours), l negative or NaN included."""
+    src = (drops["float32"] / "asmc_dob.c").read_text()
+    assert "asmc_dob_clamp(" in src.split("void asmc_dob_step(")[1]
+    helpers = src.split('#include "asmc_dob.h"')[1].split("const asmc_dob_params_t")[0]
+    test = tmp_path / "clamp.c"
+    test.write_text("#include <stdbool.h>\n#include <stdint.h>\n#include <stdio.h>\n"
+                    "#include <string.h>\n#include <float.h>\n" + helpers + r"""
+static uint32_t b(float x) { uint32_t u; memcpy(&u, &x, 4); return u; }
+static float f(uint32_t u) { float x; memcpy(&x, &u, 4); return x; }
+int main(void)
+{
+    const uint32_t base[] = { 0x00000000u, 0x80000000u, 0x7f800000u, 0xff800000u, 0x7fc00000u,
+        0xffc00001u, 0x00000001u, 0x80000001u, 0x007fffffu, 0x3f800000u, 0xbf800000u,
+        0x3f19999au, 0xbf19999au, 0x41000000u, 0xc1000000u, 0x7f7fffffu, 0xff7fffffu };
+    uint32_t v[17 * 3];
+    unsigned n = 0u, i, j, bad = 0u;
+    for (i = 0u; i < 17u; ++i) {
+        v[n++] = base[i];
+        v[n++] = base[i] + 1u;
+        v[n++] = base[i] - 1u;
+    }
+    for (i = 0u; i < n; ++i) {
+        for (j = 0u; j < n; ++j) {
+            volatile float u = f(v[i]), l = f(v[j]);
+            float want = asmc_dob_min(l, asmc_dob_max(-l, u));
+            float got = asmc_dob_clamp(u, l);
+            if (b(want) != b(got)) {
+                printf("u %08x l %08x: %08x, expected %08x\n", (unsigned)v[i], (unsigned)v[j],
+                       (unsigned)b(got), (unsigned)b(want));
+                ++bad;
+            }
+        }
+    }
+    printf("%u pairs, %u differ\n", n * n, bad);
+    return bad != 0u;
+}
+""")
+    exe = tmp_path / "clamp"
+    subprocess.run(["gcc", "-std=c99", opt, "-I", str(drops["float32"]), str(test), "-o",
+                    str(exe)], check=True, capture_output=True, text=True)
+    run = subprocess.run([str(exe)], capture_output=True, text=True)
+    assert run.returncode == 0, run.stdout[-2000:]
+    assert "2601 pairs, 0 differ" in run.stdout

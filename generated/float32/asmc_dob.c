@@ -10,6 +10,16 @@
 
 #include "asmc_dob.h"
 
+/* ASMC_DOB_RARE(x): x, with the hint that it is seldom true (GCC, clang): the compiler
+ * lays out the path where it is false (no fault, no saturation, inputs in range) as the
+ * straight line, without taken branches (each costs the Cortex-M a pipeline refill). A hint
+ * on the layout only: the value of x and of the step are the same with or without it. */
+#if defined(__GNUC__)
+#define ASMC_DOB_RARE(x) __builtin_expect(!!(x), 0)
+#else
+#define ASMC_DOB_RARE(x) (x)
+#endif
+
 #if defined(__GNUC__)
 /* one VABS (or a sign-bit clear), no library call */
 static inline float asmc_dob_abs(float x) { return __builtin_fabsf(x); }
@@ -18,6 +28,14 @@ static inline float asmc_dob_abs(float x) { return (x < 0.0f) ? -x : x; }
 #endif
 static inline float asmc_dob_min(float a, float b) { return (a < b) ? a : b; }
 static inline float asmc_dob_max(float a, float b) { return (a > b) ? a : b; }
+/* min(l, max(-l, u)), the symmetric clamp, with one comparison in the common case. When
+ * |u| > l does not hold, either |u| <= l, so -l <= u <= l and neither comparison of the clamp
+ * holds (-0.0 included: -l > u and l < u are false on equal zeros), or u or l is a NaN, and
+ * again neither holds: the clamp returns u in both cases, as this does. */
+static inline float asmc_dob_clamp(float u, float l)
+{
+    return ASMC_DOB_RARE(asmc_dob_abs(u) > l) ? asmc_dob_min(l, asmc_dob_max(-l, u)) : u;
+}
 /* y * sgn(x) as a selection: y, -y or 0, the same values as the product */
 static inline float asmc_dob_mulsgn(float y, float x)
 {
@@ -165,7 +183,7 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
                    asmc_dob_output_t *out)
 {
     const asmc_dob_params_t *p = st->p;
-    if (!st->ready) {
+    if (ASMC_DOB_RARE(!st->ready)) {
         asmc_dob_fault(out, ASMCGEN_STATUS_NOT_READY);
         return;
     }
@@ -178,8 +196,8 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
     const uint32_t u_omega = asmc_dob_bits(g.omega);
     const uint32_t u_force_ref = asmc_dob_bits(g.force_ref);
     const uint32_t u_force = asmc_dob_bits(g.force);
-    if (!(((u_theta <= 0x40400000u) || ((u_theta ^ 0x80000000u) <= 0x3f000000u)) && ((u_omega & 0x7fffffffu) <= 0x42480000u) && ((u_force_ref <= 0x442f0000u)) && ((u_force <= 0x447a0000u) || ((u_force ^ 0x80000000u) <= 0x42c80000u)))) {
-        if (!(asmc_dob_finite_bits(u_theta) && asmc_dob_finite_bits(u_omega) && asmc_dob_finite_bits(u_force_ref) && asmc_dob_finite_bits(u_force))) {
+    if (ASMC_DOB_RARE(!(((u_theta <= 0x40400000u) || ((u_theta ^ 0x80000000u) <= 0x3f000000u)) && ((u_omega & 0x7fffffffu) <= 0x42480000u) && ((u_force_ref <= 0x442f0000u)) && ((u_force <= 0x447a0000u) || ((u_force ^ 0x80000000u) <= 0x42c80000u))))) {
+        if (ASMC_DOB_RARE(!(asmc_dob_finite_bits(u_theta) && asmc_dob_finite_bits(u_omega) && asmc_dob_finite_bits(u_force_ref) && asmc_dob_finite_bits(u_force)))) {
             asmc_dob_fault(out, ASMCGEN_STATUS_INPUT_FAULT);
             return;
         }
@@ -212,8 +230,8 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
     const float y_td_hat = -p->c6*g.omega + st->z;
     const float anchor_next = ((st->f_prev == g.force) ? (st->anchor) : (g.theta));
     const float dev_count_next = asmc_dob_min(p->dev_samples, asmc_dob_max(0.0f, ((p->dev_band < w5) ? (st->dev_count + 1.0f) : (0.0f))));
-    if (y_encoder_fault) {
-        if (!asmc_dob_finite(dev_count_next)) {
+    if (ASMC_DOB_RARE(y_encoder_fault)) {
+        if (ASMC_DOB_RARE(!asmc_dob_finite(dev_count_next))) {
             asmc_dob_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
             return;
         }
@@ -233,10 +251,10 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
         const float pf_pos_next = p->c10*g.force_ref + p->c7*st->pf_pos + p->c8*st->pf_acc + p->c9*st->pf_vel;
         const float pf_vel_next = p->c11*st->pf_vel + p->c12*st->pf_acc - p->c13*st->pf_pos + p->c14*g.force_ref;
         const float pf_acc_next = p->c15*st->pf_acc - p->c16*st->pf_vel - p->c17*st->pf_pos + p->c18*g.force_ref;
-        if (y_saturated) {
-            const float y_torque = asmc_dob_min(p->torque_limit, asmc_dob_max(-p->torque_limit, w4));
+        if (ASMC_DOB_RARE(y_saturated)) {
+            const float y_torque = asmc_dob_clamp(w4, p->torque_limit);
             const float z_next = p->c21*st->z + p->c22*y_torque + p->c23*g.omega;
-            if (!asmc_dob_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + dev_count_next + z_next)) {
+            if (ASMC_DOB_RARE(!asmc_dob_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + dev_count_next + z_next))) {
                 asmc_dob_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
                 return;
             }
@@ -257,11 +275,11 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
             out->status = status | (y_load_cell_fault ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | ASMCGEN_STATUS_SATURATED | (y_force_deviation ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
         } else {
             const float w6 = asmc_dob_abs(w3);
-            const float trim_next = ((y_load_cell_fault) ? (st->trim) : (asmc_dob_min(p->trim_max, asmc_dob_max(-p->trim_max, p->c19*asmc_dob_max(0.0f, g.theta - st->trim) - p->c20*g.force + st->trim))));
+            const float trim_next = ((y_load_cell_fault) ? (st->trim) : (asmc_dob_clamp(p->c19*asmc_dob_max(0.0f, g.theta - st->trim) - p->c20*g.force + st->trim, p->trim_max)));
             const float ie_next = ((p->s_band < w6) ? (st->ie) : (p->Ts*w2 + st->ie));
             const float z_next = p->c21*st->z + p->c22*w4 + p->c23*g.omega;
             const float k_next = asmc_dob_min(p->gain_max, asmc_dob_max(p->adapt_eta, p->Ts*((p->adapt_eta < st->k) ? (asmc_dob_mulsgn(p->adapt_rate*w6, -p->adapt_eps + w6) + p->c24 - st->k*p->leakage) : (p->adapt_eta)) + st->k));
-            if (!asmc_dob_finite(w4 + pf_pos_next + pf_vel_next + pf_acc_next + trim_next + dev_count_next + ie_next + z_next + k_next)) {
+            if (ASMC_DOB_RARE(!asmc_dob_finite(w4 + pf_pos_next + pf_vel_next + pf_acc_next + trim_next + dev_count_next + ie_next + z_next + k_next))) {
                 asmc_dob_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
                 return;
             }

@@ -10,6 +10,16 @@
 
 #include "pid.h"
 
+/* PID_RARE(x): x, with the hint that it is seldom true (GCC, clang): the compiler
+ * lays out the path where it is false (no fault, no saturation, inputs in range) as the
+ * straight line, without taken branches (each costs the Cortex-M a pipeline refill). A hint
+ * on the layout only: the value of x and of the step are the same with or without it. */
+#if defined(__GNUC__)
+#define PID_RARE(x) __builtin_expect(!!(x), 0)
+#else
+#define PID_RARE(x) (x)
+#endif
+
 #if defined(__GNUC__)
 /* one VABS (or a sign-bit clear), no library call */
 static inline float pid_abs(float x) { return __builtin_fabsf(x); }
@@ -18,6 +28,14 @@ static inline float pid_abs(float x) { return (x < 0.0f) ? -x : x; }
 #endif
 static inline float pid_min(float a, float b) { return (a < b) ? a : b; }
 static inline float pid_max(float a, float b) { return (a > b) ? a : b; }
+/* min(l, max(-l, u)), the symmetric clamp, with one comparison in the common case. When
+ * |u| > l does not hold, either |u| <= l, so -l <= u <= l and neither comparison of the clamp
+ * holds (-0.0 included: -l > u and l < u are false on equal zeros), or u or l is a NaN, and
+ * again neither holds: the clamp returns u in both cases, as this does. */
+static inline float pid_clamp(float u, float l)
+{
+    return PID_RARE(pid_abs(u) > l) ? pid_min(l, pid_max(-l, u)) : u;
+}
 /* The bit pattern of an IEEE-754 binary32 (a union read: defined in C99). */
 static inline uint32_t pid_bits(float x)
 {
@@ -135,7 +153,7 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
               pid_output_t *out)
 {
     const pid_params_t *p = st->p;
-    if (!st->ready) {
+    if (PID_RARE(!st->ready)) {
         pid_fault(out, ASMCGEN_STATUS_NOT_READY);
         return;
     }
@@ -148,8 +166,8 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     const uint32_t u_omega = pid_bits(g.omega);
     const uint32_t u_force_ref = pid_bits(g.force_ref);
     const uint32_t u_force = pid_bits(g.force);
-    if (!(((u_theta <= 0x40400000u) || ((u_theta ^ 0x80000000u) <= 0x3f000000u)) && ((u_omega & 0x7fffffffu) <= 0x42480000u) && ((u_force_ref <= 0x442f0000u)) && ((u_force <= 0x447a0000u) || ((u_force ^ 0x80000000u) <= 0x42c80000u)))) {
-        if (!(pid_finite_bits(u_theta) && pid_finite_bits(u_omega) && pid_finite_bits(u_force_ref) && pid_finite_bits(u_force))) {
+    if (PID_RARE(!(((u_theta <= 0x40400000u) || ((u_theta ^ 0x80000000u) <= 0x3f000000u)) && ((u_omega & 0x7fffffffu) <= 0x42480000u) && ((u_force_ref <= 0x442f0000u)) && ((u_force <= 0x447a0000u) || ((u_force ^ 0x80000000u) <= 0x42c80000u))))) {
+        if (PID_RARE(!(pid_finite_bits(u_theta) && pid_finite_bits(u_omega) && pid_finite_bits(u_force_ref) && pid_finite_bits(u_force)))) {
             pid_fault(out, ASMCGEN_STATUS_INPUT_FAULT);
             return;
         }
@@ -180,8 +198,8 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     const bool y_force_deviation = st->dev_count > p->c0 && w4 > p->dev_band;
     const float anchor_next = ((st->f_prev == g.force) ? (st->anchor) : (g.theta));
     const float dev_count_next = pid_min(p->dev_samples, pid_max(0.0f, ((p->dev_band < w4) ? (st->dev_count + 1.0f) : (0.0f))));
-    if (y_encoder_fault) {
-        if (!pid_finite(dev_count_next)) {
+    if (PID_RARE(y_encoder_fault)) {
+        if (PID_RARE(!pid_finite(dev_count_next))) {
             pid_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
             return;
         }
@@ -200,8 +218,8 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
         const float pf_pos_next = p->c1*st->pf_pos + p->c2*st->pf_acc + p->c3*st->pf_vel + p->c4*g.force_ref;
         const float pf_vel_next = p->c5*st->pf_vel + p->c6*st->pf_acc - p->c7*st->pf_pos + p->c8*g.force_ref;
         const float pf_acc_next = -p->c10*st->pf_vel - p->c11*st->pf_pos + p->c12*g.force_ref + p->c9*st->pf_acc;
-        if (y_saturated) {
-            if (!pid_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + dev_count_next)) {
+        if (PID_RARE(y_saturated)) {
+            if (PID_RARE(!pid_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + dev_count_next))) {
                 pid_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
                 return;
             }
@@ -217,9 +235,9 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
             st->dev_count = dev_count_next;
             out->status = status | (y_load_cell_fault ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | ASMCGEN_STATUS_SATURATED | (y_force_deviation ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
         } else {
-            const float trim_next = ((y_load_cell_fault) ? (st->trim) : (pid_min(p->trim_max, pid_max(-p->trim_max, p->c13*pid_max(0.0f, g.theta - st->trim) - p->c14*g.force + st->trim))));
+            const float trim_next = ((y_load_cell_fault) ? (st->trim) : (pid_clamp(p->c13*pid_max(0.0f, g.theta - st->trim) - p->c14*g.force + st->trim, p->trim_max)));
             const float xi_next = pid_min(p->torque_limit, pid_max(w5, p->c15*w2 + st->xi));
-            if (!pid_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + trim_next + dev_count_next + xi_next)) {
+            if (PID_RARE(!pid_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + trim_next + dev_count_next + xi_next))) {
                 pid_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
                 return;
             }

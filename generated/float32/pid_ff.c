@@ -10,6 +10,16 @@
 
 #include "pid_ff.h"
 
+/* PID_FF_RARE(x): x, with the hint that it is seldom true (GCC, clang): the compiler
+ * lays out the path where it is false (no fault, no saturation, inputs in range) as the
+ * straight line, without taken branches (each costs the Cortex-M a pipeline refill). A hint
+ * on the layout only: the value of x and of the step are the same with or without it. */
+#if defined(__GNUC__)
+#define PID_FF_RARE(x) __builtin_expect(!!(x), 0)
+#else
+#define PID_FF_RARE(x) (x)
+#endif
+
 #if defined(__GNUC__)
 /* one VABS (or a sign-bit clear), no library call */
 static inline float pid_ff_abs(float x) { return __builtin_fabsf(x); }
@@ -18,6 +28,14 @@ static inline float pid_ff_abs(float x) { return (x < 0.0f) ? -x : x; }
 #endif
 static inline float pid_ff_min(float a, float b) { return (a < b) ? a : b; }
 static inline float pid_ff_max(float a, float b) { return (a > b) ? a : b; }
+/* min(l, max(-l, u)), the symmetric clamp, with one comparison in the common case. When
+ * |u| > l does not hold, either |u| <= l, so -l <= u <= l and neither comparison of the clamp
+ * holds (-0.0 included: -l > u and l < u are false on equal zeros), or u or l is a NaN, and
+ * again neither holds: the clamp returns u in both cases, as this does. */
+static inline float pid_ff_clamp(float u, float l)
+{
+    return PID_FF_RARE(pid_ff_abs(u) > l) ? pid_ff_min(l, pid_ff_max(-l, u)) : u;
+}
 /* The bit pattern of an IEEE-754 binary32 (a union read: defined in C99). */
 static inline uint32_t pid_ff_bits(float x)
 {
@@ -137,7 +155,7 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
                  pid_ff_output_t *out)
 {
     const pid_ff_params_t *p = st->p;
-    if (!st->ready) {
+    if (PID_FF_RARE(!st->ready)) {
         pid_ff_fault(out, ASMCGEN_STATUS_NOT_READY);
         return;
     }
@@ -150,8 +168,8 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
     const uint32_t u_omega = pid_ff_bits(g.omega);
     const uint32_t u_force_ref = pid_ff_bits(g.force_ref);
     const uint32_t u_force = pid_ff_bits(g.force);
-    if (!(((u_theta <= 0x40400000u) || ((u_theta ^ 0x80000000u) <= 0x3f000000u)) && ((u_omega & 0x7fffffffu) <= 0x42480000u) && ((u_force_ref <= 0x442f0000u)) && ((u_force <= 0x447a0000u) || ((u_force ^ 0x80000000u) <= 0x42c80000u)))) {
-        if (!(pid_ff_finite_bits(u_theta) && pid_ff_finite_bits(u_omega) && pid_ff_finite_bits(u_force_ref) && pid_ff_finite_bits(u_force))) {
+    if (PID_FF_RARE(!(((u_theta <= 0x40400000u) || ((u_theta ^ 0x80000000u) <= 0x3f000000u)) && ((u_omega & 0x7fffffffu) <= 0x42480000u) && ((u_force_ref <= 0x442f0000u)) && ((u_force <= 0x447a0000u) || ((u_force ^ 0x80000000u) <= 0x42c80000u))))) {
+        if (PID_FF_RARE(!(pid_ff_finite_bits(u_theta) && pid_ff_finite_bits(u_omega) && pid_ff_finite_bits(u_force_ref) && pid_ff_finite_bits(u_force)))) {
             pid_ff_fault(out, ASMCGEN_STATUS_INPUT_FAULT);
             return;
         }
@@ -182,8 +200,8 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
     const bool y_force_deviation = st->dev_count > p->c1 && w4 > p->dev_band;
     const float anchor_next = ((st->f_prev == g.force) ? (st->anchor) : (g.theta));
     const float dev_count_next = pid_ff_min(p->dev_samples, pid_ff_max(0.0f, ((p->dev_band < w4) ? (st->dev_count + 1.0f) : (0.0f))));
-    if (y_encoder_fault) {
-        if (!pid_ff_finite(dev_count_next)) {
+    if (PID_FF_RARE(y_encoder_fault)) {
+        if (PID_FF_RARE(!pid_ff_finite(dev_count_next))) {
             pid_ff_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
             return;
         }
@@ -202,8 +220,8 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
         const float pf_pos_next = p->c2*st->pf_pos + p->c3*st->pf_acc + p->c4*st->pf_vel + p->c5*g.force_ref;
         const float pf_vel_next = p->c6*st->pf_vel + p->c7*st->pf_acc - p->c8*st->pf_pos + p->c9*g.force_ref;
         const float pf_acc_next = p->c10*st->pf_acc - p->c11*st->pf_vel - p->c12*st->pf_pos + p->c13*g.force_ref;
-        if (y_saturated) {
-            if (!pid_ff_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + dev_count_next)) {
+        if (PID_FF_RARE(y_saturated)) {
+            if (PID_FF_RARE(!pid_ff_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + dev_count_next))) {
                 pid_ff_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
                 return;
             }
@@ -219,9 +237,9 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
             st->dev_count = dev_count_next;
             out->status = status | (y_load_cell_fault ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | ASMCGEN_STATUS_SATURATED | (y_force_deviation ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
         } else {
-            const float trim_next = ((y_load_cell_fault) ? (st->trim) : (pid_ff_min(p->trim_max, pid_ff_max(-p->trim_max, p->c14*pid_ff_max(0.0f, g.theta - st->trim) - p->c15*g.force + st->trim))));
+            const float trim_next = ((y_load_cell_fault) ? (st->trim) : (pid_ff_clamp(p->c14*pid_ff_max(0.0f, g.theta - st->trim) - p->c15*g.force + st->trim, p->trim_max)));
             const float xi_next = pid_ff_min(p->torque_limit, pid_ff_max(w5, p->c16*w2 + st->xi));
-            if (!pid_ff_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + trim_next + dev_count_next + xi_next)) {
+            if (PID_FF_RARE(!pid_ff_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + trim_next + dev_count_next + xi_next))) {
                 pid_ff_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
                 return;
             }

@@ -10,6 +10,16 @@
 
 #include "smc.h"
 
+/* SMC_RARE(x): x, with the hint that it is seldom true (GCC, clang): the compiler
+ * lays out the path where it is false (no fault, no saturation, inputs in range) as the
+ * straight line, without taken branches (each costs the Cortex-M a pipeline refill). A hint
+ * on the layout only: the value of x and of the step are the same with or without it. */
+#if defined(__GNUC__)
+#define SMC_RARE(x) __builtin_expect(!!(x), 0)
+#else
+#define SMC_RARE(x) (x)
+#endif
+
 #if defined(__GNUC__)
 /* one VABS (or a sign-bit clear), no library call */
 static inline float smc_abs(float x) { return __builtin_fabsf(x); }
@@ -18,6 +28,14 @@ static inline float smc_abs(float x) { return (x < 0.0f) ? -x : x; }
 #endif
 static inline float smc_min(float a, float b) { return (a < b) ? a : b; }
 static inline float smc_max(float a, float b) { return (a > b) ? a : b; }
+/* min(l, max(-l, u)), the symmetric clamp, with one comparison in the common case. When
+ * |u| > l does not hold, either |u| <= l, so -l <= u <= l and neither comparison of the clamp
+ * holds (-0.0 included: -l > u and l < u are false on equal zeros), or u or l is a NaN, and
+ * again neither holds: the clamp returns u in both cases, as this does. */
+static inline float smc_clamp(float u, float l)
+{
+    return SMC_RARE(smc_abs(u) > l) ? smc_min(l, smc_max(-l, u)) : u;
+}
 /* y * sgn(x) as a selection: y, -y or 0, the same values as the product */
 static inline float smc_mulsgn(float y, float x)
 {
@@ -145,7 +163,7 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
               smc_output_t *out)
 {
     const smc_params_t *p = st->p;
-    if (!st->ready) {
+    if (SMC_RARE(!st->ready)) {
         smc_fault(out, ASMCGEN_STATUS_NOT_READY);
         return;
     }
@@ -158,8 +176,8 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
     const uint32_t u_omega = smc_bits(g.omega);
     const uint32_t u_force_ref = smc_bits(g.force_ref);
     const uint32_t u_force = smc_bits(g.force);
-    if (!(((u_theta <= 0x40400000u) || ((u_theta ^ 0x80000000u) <= 0x3f000000u)) && ((u_omega & 0x7fffffffu) <= 0x42480000u) && ((u_force_ref <= 0x442f0000u)) && ((u_force <= 0x447a0000u) || ((u_force ^ 0x80000000u) <= 0x42c80000u)))) {
-        if (!(smc_finite_bits(u_theta) && smc_finite_bits(u_omega) && smc_finite_bits(u_force_ref) && smc_finite_bits(u_force))) {
+    if (SMC_RARE(!(((u_theta <= 0x40400000u) || ((u_theta ^ 0x80000000u) <= 0x3f000000u)) && ((u_omega & 0x7fffffffu) <= 0x42480000u) && ((u_force_ref <= 0x442f0000u)) && ((u_force <= 0x447a0000u) || ((u_force ^ 0x80000000u) <= 0x42c80000u))))) {
+        if (SMC_RARE(!(smc_finite_bits(u_theta) && smc_finite_bits(u_omega) && smc_finite_bits(u_force_ref) && smc_finite_bits(u_force)))) {
             smc_fault(out, ASMCGEN_STATUS_INPUT_FAULT);
             return;
         }
@@ -191,8 +209,8 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
     const bool y_force_deviation = st->dev_count > p->c5 && w5 > p->dev_band;
     const float anchor_next = ((st->f_prev == g.force) ? (st->anchor) : (g.theta));
     const float dev_count_next = smc_min(p->dev_samples, smc_max(0.0f, ((p->dev_band < w5) ? (st->dev_count + 1.0f) : (0.0f))));
-    if (y_encoder_fault) {
-        if (!smc_finite(dev_count_next)) {
+    if (SMC_RARE(y_encoder_fault)) {
+        if (SMC_RARE(!smc_finite(dev_count_next))) {
             smc_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
             return;
         }
@@ -210,9 +228,9 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
         const float pf_pos_next = p->c6*st->pf_pos + p->c7*st->pf_acc + p->c8*st->pf_vel + p->c9*g.force_ref;
         const float pf_vel_next = p->c10*st->pf_vel + p->c11*st->pf_acc - p->c12*st->pf_pos + p->c13*g.force_ref;
         const float pf_acc_next = p->c14*st->pf_acc - p->c15*st->pf_vel - p->c16*st->pf_pos + p->c17*g.force_ref;
-        if (y_saturated) {
-            const float y_torque = smc_min(p->torque_limit, smc_max(-p->torque_limit, w4));
-            if (!smc_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + dev_count_next)) {
+        if (SMC_RARE(y_saturated)) {
+            const float y_torque = smc_clamp(w4, p->torque_limit);
+            if (SMC_RARE(!smc_finite(y_torque + pf_pos_next + pf_vel_next + pf_acc_next + dev_count_next))) {
                 smc_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
                 return;
             }
@@ -229,9 +247,9 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
             st->dev_count = dev_count_next;
             out->status = status | (y_load_cell_fault ? ASMCGEN_STATUS_LOAD_CELL_FAULT : 0u) | ASMCGEN_STATUS_SATURATED | (y_force_deviation ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u);
         } else {
-            const float trim_next = ((y_load_cell_fault) ? (st->trim) : (smc_min(p->trim_max, smc_max(-p->trim_max, p->c18*smc_max(0.0f, g.theta - st->trim) - p->c19*g.force + st->trim))));
+            const float trim_next = ((y_load_cell_fault) ? (st->trim) : (smc_clamp(p->c18*smc_max(0.0f, g.theta - st->trim) - p->c19*g.force + st->trim, p->trim_max)));
             const float ie_next = ((p->s_band < smc_abs(w3)) ? (st->ie) : (p->Ts*w2 + st->ie));
-            if (!smc_finite(w4 + pf_pos_next + pf_vel_next + pf_acc_next + trim_next + dev_count_next + ie_next)) {
+            if (SMC_RARE(!smc_finite(w4 + pf_pos_next + pf_vel_next + pf_acc_next + trim_next + dev_count_next + ie_next))) {
                 smc_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
                 return;
             }
