@@ -223,7 +223,41 @@ def _flow_block(system: DiscreteSystem, printer, ctypes: Mapping[str, str]) -> d
              + [f"{s.name}_next" for s in system.states])
     tree = plan([(s.name, e) for s, e in system.step], system.continuous.gates, roots,
                 lambda e: [s.name for s in e.free_symbols], _specialise)
-    return _printed(tree, system, printer, ctypes, {})
+    return _hoisted_outputs(_printed(tree, system, printer, ctypes, {}))
+
+
+def _printed_leaves(b: dict[str, Any]) -> list[dict[str, Any]]:
+    return [b] if b["gate"] is None else _printed_leaves(b["then"]) + _printed_leaves(b["else"])
+
+
+def _hoisted_outputs(root: dict[str, Any]) -> dict[str, Any]:
+    """The outputs every leaf writes with the same value, when that value is known before the
+    first split (a local of the first block, a state, an input or a constant), are written
+    once there instead of in each leaf (``early_outputs``): fewer values live across the
+    paths (on the M4F, fewer FPU registers to save). The memory they leave is the same: a
+    leaf that faults overwrites every output, the others write what they wrote before, and
+    every early write still comes before the first store to the state (out->k = st->k reads
+    the present gain)."""
+    root["early_outputs"] = []
+    leaves = _printed_leaves(root)
+    if len(leaves) < 2:
+        return root
+
+    def block_locals(b):
+        names = {l["name"] for l in b["locals"]}
+        if b["gate"] is not None:
+            names |= block_locals(b["then"]) | block_locals(b["else"])
+        return names
+
+    inner = block_locals(root) - {l["name"] for l in root["locals"]}
+    first = leaves[0]["outputs"]
+    early = [o for i, o in enumerate(first)
+             if all(len(l["outputs"]) == len(first) and l["outputs"][i] == o for l in leaves)
+             and o["value"] not in inner]
+    for leaf in leaves:
+        leaf["outputs"] = [o for o in leaf["outputs"] if o not in early]
+    root["early_outputs"] = early
+    return root
 
 
 def _printed(b: Block, system: DiscreteSystem, printer, ctypes, above) -> dict[str, Any]:
@@ -231,7 +265,7 @@ def _printed(b: Block, system: DiscreteSystem, printer, ctypes, above) -> dict[s
     out: dict[str, Any] = {
         "locals": [{"ctype": ctypes[n], "name": n, "expr": printer.doprint(e)}
                    for n, e in b.statements],
-        "gate": b.gate}
+        "gate": b.gate, "early_outputs": []}
     if b.gate is not None:
         out["then"] = _printed(b.then, system, printer, ctypes, on_path)
         out["else"] = _printed(b.orelse, system, printer, ctypes, on_path)

@@ -218,7 +218,10 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
      * stored, and the clamped inputs; a held state is the present one): a sum with a NaN or
      * an infinity in it is not finite (NaN and infinity propagate through the additions
      * whatever their order); finite terms of the size a state can reach cannot overflow it.
-     * The outputs are written before the stores (some are the present state). */
+     * The outputs are written before the stores (some are the present state); those that are
+     * the same on every path once, before the split (fewer values live across it; a path that
+     * faults overwrites every output; out is an object of its own, not the state or the
+     * inputs). */
     const float w0 = -g.theta;
     const float w1 = st->pf_pos + st->trim;
     const float w2 = w0 + w1;
@@ -230,17 +233,17 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
     const float y_td_hat = -p->c6*g.omega + st->z;
     const float anchor_next = ((st->f_prev == g.force) ? (st->anchor) : (g.theta));
     const float dev_count_next = asmc_dob_min(p->dev_samples, asmc_dob_max(0.0f, ((p->dev_band < w5) ? (st->dev_count + 1.0f) : (0.0f))));
+    out->theta_d = w1;
+    out->error = w2;
+    out->s = w3;
+    out->k = st->k;
+    out->td_hat = y_td_hat;
     if (ASMC_DOB_RARE(y_encoder_fault)) {
         if (ASMC_DOB_RARE(!asmc_dob_finite(dev_count_next))) {
             asmc_dob_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
             return;
         }
         out->torque = 0.0f;
-        out->theta_d = w1;
-        out->error = w2;
-        out->s = w3;
-        out->k = st->k;
-        out->td_hat = y_td_hat;
         st->f_prev = g.force;
         st->anchor = anchor_next;
         st->dev_count = dev_count_next;
@@ -259,11 +262,6 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
                 return;
             }
             out->torque = y_torque;
-            out->theta_d = w1;
-            out->error = w2;
-            out->s = w3;
-            out->k = st->k;
-            out->td_hat = y_td_hat;
             st->pf_pos = pf_pos_next;
             st->pf_vel = pf_vel_next;
             st->pf_acc = pf_acc_next;
@@ -284,11 +282,6 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
                 return;
             }
             out->torque = w4;
-            out->theta_d = w1;
-            out->error = w2;
-            out->s = w3;
-            out->k = st->k;
-            out->td_hat = y_td_hat;
             st->pf_pos = pf_pos_next;
             st->pf_vel = pf_vel_next;
             st->pf_acc = pf_acc_next;

@@ -117,7 +117,8 @@ void asmc_dob_init(asmc_dob_state_t *st, const asmc_dob_params_t *p);
  *  parameters leave the controller not ready. */
 void asmc_dob_reset(asmc_dob_state_t *st, const asmc_dob_input_t *in);
 
-/** One sample: outputs from the present state and inputs, then the next state. */
+/** One sample: outputs from the present state and inputs, then the next state. out is an
+ *  object of its own: it must not overlap the state or the inputs. */
 void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
               asmc_dob_output_t *out);
 

@@ -188,7 +188,10 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
      * stored, and the clamped inputs; a held state is the present one): a sum with a NaN or
      * an infinity in it is not finite (NaN and infinity propagate through the additions
      * whatever their order); finite terms of the size a state can reach cannot overflow it.
-     * The outputs are written before the stores (some are the present state). */
+     * The outputs are written before the stores (some are the present state); those that are
+     * the same on every path once, before the split (fewer values live across it; a path that
+     * faults overwrites every output; out is an object of its own, not the state or the
+     * inputs). */
     const float w0 = -g.theta;
     const float w1 = st->pf_pos + st->trim;
     const float w2 = w0 + w1;
@@ -198,14 +201,14 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
     const bool y_force_deviation = st->dev_count > p->c0 && w4 > p->dev_band;
     const float anchor_next = ((st->f_prev == g.force) ? (st->anchor) : (g.theta));
     const float dev_count_next = pid_min(p->dev_samples, pid_max(0.0f, ((p->dev_band < w4) ? (st->dev_count + 1.0f) : (0.0f))));
+    out->theta_d = w1;
+    out->error = w2;
     if (PID_RARE(y_encoder_fault)) {
         if (PID_RARE(!pid_finite(dev_count_next))) {
             pid_fault(out, ASMCGEN_STATUS_NUMERIC_FAULT);
             return;
         }
         out->torque = 0.0f;
-        out->theta_d = w1;
-        out->error = w2;
         st->f_prev = g.force;
         st->anchor = anchor_next;
         st->dev_count = dev_count_next;
@@ -224,8 +227,6 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
                 return;
             }
             out->torque = y_torque;
-            out->theta_d = w1;
-            out->error = w2;
             st->pf_pos = pf_pos_next;
             st->pf_vel = pf_vel_next;
             st->pf_acc = pf_acc_next;
@@ -242,8 +243,6 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
                 return;
             }
             out->torque = y_torque;
-            out->theta_d = w1;
-            out->error = w2;
             st->pf_pos = pf_pos_next;
             st->pf_vel = pf_vel_next;
             st->pf_acc = pf_acc_next;

@@ -96,7 +96,8 @@ void pid_init(pid_state_t *st, const pid_params_t *p);
  *  parameters leave the controller not ready. */
 void pid_reset(pid_state_t *st, const pid_input_t *in);
 
-/** One sample: outputs from the present state and inputs, then the next state. */
+/** One sample: outputs from the present state and inputs, then the next state. out is an
+ *  object of its own: it must not overlap the state or the inputs. */
 void pid_step(pid_state_t *st, const pid_input_t *in,
          pid_output_t *out);
 

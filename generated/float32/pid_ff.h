@@ -98,7 +98,8 @@ void pid_ff_init(pid_ff_state_t *st, const pid_ff_params_t *p);
  *  parameters leave the controller not ready. */
 void pid_ff_reset(pid_ff_state_t *st, const pid_ff_input_t *in);
 
-/** One sample: outputs from the present state and inputs, then the next state. */
+/** One sample: outputs from the present state and inputs, then the next state. out is an
+ *  object of its own: it must not overlap the state or the inputs. */
 void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
             pid_ff_output_t *out);
 

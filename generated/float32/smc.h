@@ -102,7 +102,8 @@ void smc_init(smc_state_t *st, const smc_params_t *p);
  *  parameters leave the controller not ready. */
 void smc_reset(smc_state_t *st, const smc_input_t *in);
 
-/** One sample: outputs from the present state and inputs, then the next state. */
+/** One sample: outputs from the present state and inputs, then the next state. out is an
+ *  object of its own: it must not overlap the state or the inputs. */
 void smc_step(smc_state_t *st, const smc_input_t *in,
          smc_output_t *out);
 
