@@ -61,12 +61,32 @@ void w_mul64_c16(const int32_t *ab, int64_t *out, int32_t n)
 {
     for (int32_t i = 0; i < n; i++) { out[i] = asmcgen_mul64_c16(ab[2 * i], ab[2 * i + 1]); }
 }
-/* a sum of products as the generated step writes it, then the accumulator's high word */
+/* a sum of products as the generated step writes it: a first term, products accumulated */
 void w_mac(const int32_t *ab, int64_t *out, int32_t n)
 {
     for (int32_t i = 0; i < n; i++) {
-        out[i] = asmcgen_mul64(ab[4 * i], ab[4 * i + 1]) + asmcgen_mul64(ab[4 * i + 2], ab[4 * i + 3])
+        out[i] = asmcgen_mac64(asmcgen_mul64(ab[4 * i], ab[4 * i + 1]), ab[4 * i + 2], ab[4 * i + 3])
                  + asmcgen_mul64_c16(ab[4 * i + 1], ab[4 * i + 2]);
+    }
+}
+/* one product onto an accumulator: (acc low word, acc high word, a, b) */
+void w_mac64(const int32_t *ab, int64_t *out, int32_t n)
+{
+    for (int32_t i = 0; i < n; i++) {
+        const int64_t acc = (int64_t)((uint64_t)(uint32_t)ab[4 * i]
+                                      | ((uint64_t)(uint32_t)ab[4 * i + 1] << 32));
+        out[i] = asmcgen_mac64(acc, ab[4 * i + 2], ab[4 * i + 3]);
+    }
+}
+/* 16-bit coefficients' products onto an accumulator, chained as in a sum: 2^16, 2^15, 2^0 */
+void w_mac64_c16(const int32_t *ab, int64_t *out, int32_t n)
+{
+    for (int32_t i = 0; i < n; i++) {
+        const int64_t acc = (int64_t)((uint64_t)(uint32_t)ab[4 * i]
+                                      | ((uint64_t)(uint32_t)ab[4 * i + 1] << 32));
+        const int32_t c = ab[4 * i + 2], x = ab[4 * i + 3];
+        out[i] = asmcgen_mac64_c16s(asmcgen_mac64_c16s(asmcgen_mac64_c16(acc, c, x), c, x, 15),
+                                    x, c, 0);
     }
 }
 """
@@ -84,6 +104,10 @@ def _operands(n_random: int, seed: int) -> list[int]:
 
 def _sext16(c: int) -> int:
     return ((c & 0xFFFF) ^ 0x8000) - 0x8000
+
+
+def _sext32(c: int) -> int:
+    return ((c & 0xFFFFFFFF) ^ 0x80000000) - 0x80000000
 
 
 def _helper_build(drop, work, cc: list[str], opt: str) -> CrossBuild:
@@ -119,8 +143,9 @@ COMPILERS = {"gcc": lambda: [toolchain(), *TARGETS["cortex-m0plus"].cflags],
 @pytest.mark.parametrize("compiler", COMPILERS)
 @pytest.mark.parametrize("opt", ["-O0", "-O1", "-O2", "-O3", "-Os"])
 def test_thumb1_multiply_exact_on_the_emulated_m0plus(drops, tmp_path, compiler, opt):
-    """asmcgen_mul64 and asmcgen_mul64_c16 (the inline assembly: no __aeabi_lmul) on edge
-    operands and random ones, and a sum of products, equal Python's exact products."""
+    """asmcgen_mul64, asmcgen_mac64, asmcgen_mul64_c16 and asmcgen_mac64_c16(s) (the inline
+    assembly: no __aeabi_lmul) on edge operands and random ones, and sums of products, equal
+    Python's exact products."""
     if compiler == "clang" and shutil.which("clang") is None:
         pytest.skip("clang not installed")
     b = _helper_build(drops["fixed"], tmp_path, COMPILERS[compiler](), opt)
@@ -136,6 +161,19 @@ def test_thumb1_multiply_exact_on_the_emulated_m0plus(drops, tmp_path, compiler,
     want = [a * b_ + c * d + _sext16(b_) * c * 65536
             for a, b_, c, d in zip(quads[::4], quads[1::4], quads[2::4], quads[3::4])]
     assert _run(emu, "w_mac", quads, 4) == want
+    # asmcgen_mac64 alone: accumulators up to +-2^62 (any sum with a product stays in int64)
+    rng = random.Random(11)
+    accs = [0, -1, 1, 2**62 - 1, -(2**62), 2**32 - 1, -(2**32)]
+    accs += [rng.randint(-(2**62), 2**62 - 1) for _ in range(len(pairs) - len(accs))]
+    macs = [w for acc, (a, x) in zip(accs, pairs)
+            for w in (_sext32(acc & 0xFFFFFFFF), _sext32(acc >> 32), a, x)]
+    assert _run(emu, "w_mac64", macs, 4) == [acc + a * x for acc, (a, x) in zip(accs, pairs)]
+    small = [max(-(2**60), min(2**60, acc // 4)) for acc in accs]  # room for three products
+    macs = [w for acc, (c, x) in zip(small, pairs)
+            for w in (_sext32(acc & 0xFFFFFFFF), _sext32(acc >> 32), c, x)]
+    assert _run(emu, "w_mac64_c16", macs, 4) == [
+        acc + _sext16(c) * x * 65536 + _sext16(c) * x * 32768 + _sext16(x) * c
+        for acc, (c, x) in zip(small, pairs)]
 
 
 @needs_arm

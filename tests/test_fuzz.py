@@ -123,6 +123,8 @@ int64_t w_mul64(int32_t a, int32_t b);
 int64_t w_mul64_halves(int32_t a, int32_t b);
 int64_t w_mul64_c16s(int32_t c, int32_t x, unsigned s);
 int64_t w_mul64_c16s_halves(int32_t c, int32_t x, unsigned s);
+int64_t w_mac64(int64_t acc, int32_t a, int32_t b);
+int64_t w_mac64_halves(int64_t acc, int32_t a, int32_t b);
 int32_t w_add_sat32(int32_t a, int32_t b);
 int32_t w_add_sat32_portable(int32_t a, int32_t b);
 int64_t w_mulsgn64(int32_t x, int32_t sg);
@@ -147,6 +149,7 @@ int32_t w_abs32(int32_t x) { return asmcgen_abs32(x); }
 int32_t w_rsr32_small(int32_t x, unsigned s) { return asmcgen_rsr32_small(x, s); }
 int64_t w_mul64(int32_t a, int32_t b) { return asmcgen_mul64(a, b); }
 int64_t w_mul64_c16s(int32_t c, int32_t x, unsigned s) { return asmcgen_mul64_c16s(c, x, s); }
+int64_t w_mac64(int64_t acc, int32_t a, int32_t b) { return asmcgen_mac64(acc, a, b); }
 int32_t w_add_sat32(int32_t a, int32_t b) { return asmcgen_add_sat32(a, b); }
 int64_t w_mulsgn64(int32_t x, int32_t sg) { return asmcgen_mulsgn64(x, sg); }
 int32_t w_mulsgn32(int32_t x, int32_t sg) { return asmcgen_mulsgn32(x, sg); }
@@ -161,6 +164,10 @@ int64_t w_asr64_words(int64_t x, unsigned n) { return asmcgen_asr64_words(x, n);
 #define asmcgen_mul64 h_mul64
 #define asmcgen_mul64_c16 h_mul64_c16
 #define asmcgen_mul64_c16s h_mul64_c16s
+#define asmcgen_mac64 h_mac64
+#define asmcgen_mac64_c16 h_mac64_c16
+#define asmcgen_mac64_c16s h_mac64_c16s
+#undef ASMCGEN_REREAD
 #define asmcgen_mulsgn64 h_mulsgn64
 #define asmcgen_mulsgn32 h_mulsgn32
 #define asmcgen_lsl64 h_lsl64
@@ -183,6 +190,7 @@ int64_t w_asr64_words(int64_t x, unsigned n) { return asmcgen_asr64_words(x, n);
 #pragma pop_macro("__GNUC__")
 int64_t w_mul64_halves(int32_t a, int32_t b) { return h_mul64(a, b); }
 int64_t w_mul64_c16s_halves(int32_t c, int32_t x, unsigned s) { return h_mul64_c16s(c, x, s); }
+int64_t w_mac64_halves(int64_t acc, int32_t a, int32_t b) { return h_mac64(acc, a, b); }
 int32_t w_add_sat32_portable(int32_t a, int32_t b) { return h_add_sat32(a, b); }
 int64_t w_asr64_words_halves(int64_t x, unsigned n) { return h_asr64_words(x, n); }
 """
@@ -292,6 +300,16 @@ def test_mul64_both_forms_exact(helpers, a, b):
     Thumb-1 form (built here on the host with ASMCGEN_MUL64_HALVES)."""
     assert helpers.w_mul64(a, b) == a * b
     assert helpers.w_mul64_halves(a, b) == a * b
+
+
+@HYP
+@given(acc=st.integers(-(2**62), 2**62 - 1) | st.sampled_from([0, -1, 2**62 - 1, -(2**62)]),
+       a=int32 | st.sampled_from(EDGES32), b=int32 | st.sampled_from(EDGES32))
+def test_mac64_both_forms_exact(helpers, acc, a, b):
+    """The product accumulated (the step's sums of products) is exact in both forms, for any
+    accumulator whose sum with any product stays in int64 (|product| <= 2^62)."""
+    assert helpers.w_mac64(acc, a, b) == acc + a * b
+    assert helpers.w_mac64_halves(acc, a, b) == acc + a * b
 
 
 @HYP

@@ -89,7 +89,7 @@ void asmc_dob_reset(asmc_dob_state_t *st, const asmc_dob_input_t *in)
     const int32_t r7 = 0;
     const int32_t r8 = 0;
     const int32_t r9 = 0;
-    const int32_t r18 = asmcgen_rsr64_hi(asmcgen_mul64(p->c6, in_omega) + asmcgen_rsr64(asmcgen_mul64(p->lead_over_2pi, in_force), 4)); /* in range by construction */
+    const int32_t r18 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_rsr64(asmcgen_mul64(p->lead_over_2pi, in_force), 4), p->c6, in_omega)); /* in range by construction */
     st->pf_pos = r4;
     st->pf_vel = in_omega;
     st->pf_acc = r6;
@@ -154,7 +154,7 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
     out->error = t23;
     const int32_t t28 = asmcgen_rsr32(st->pf_vel, 6);
     const int32_t t29 = asmcgen_rsr32_small(in_omega, 6);
-    const int32_t t30 = asmcgen_rsr64_hi(asmcgen_lsl64((int64_t)t28, 32) - asmcgen_lsl64((int64_t)t29, 32) + asmcgen_mul64(p->c1, st->ie) + asmcgen_mul64(p->c2, t23)); /* in range by construction */
+    const int32_t t30 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mac64(asmcgen_lsl64((int64_t)t28, 32) - asmcgen_lsl64((int64_t)t29, 32), p->c1, st->ie), p->c2, t23)); /* in range by construction */
     out->s = t30;
     const int32_t t45 = asmcgen_rsr32(st->z, 1);
     const int32_t t48 = asmcgen_rsr32_small(in_force, 1);
@@ -177,7 +177,7 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
     const bool t78 = st->dev_count > p->c5;
     const bool t82 = t78 && t81;
     status |= t82 ? ASMCGEN_STATUS_FORCE_DEVIATION : 0u;
-    const int32_t t93 = asmcgen_rsr64_hi(asmcgen_lsl64((int64_t)t45, 32) + asmcgen_mul64(p->neg_c6, in_omega)); /* in range by construction */
+    const int32_t t93 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_lsl64((int64_t)t45, 32), p->neg_c6, in_omega)); /* in range by construction */
     out->td_hat = t93;
     const int32_t t195 = 2097152;
     const int32_t t199 = asmcgen_add_sat32(st->dev_count, t195);
@@ -196,24 +196,25 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
         out->torque = t87;
         out->status = status | ASMCGEN_STATUS_ENCODER_FAULT;
     } else {
+        ASMCGEN_REREAD(st);
         st->th_prev = in_theta;
         const int32_t t34 = asmcgen_sgn_i32(t30);
         const int32_t t46 = asmcgen_rsr32(st->k, 13);
-        const int32_t t47 = asmcgen_rsr64_hi(asmcgen_lsl64((int64_t)t45, 32) + asmcgen_mul64(p->c3, t23) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_lsl64(asmcgen_mulsgn64(t46, t34), 32) + asmcgen_mul64(p->neg_c0, in_omega)); /* in range by construction */
+        const int32_t t47 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mac64(asmcgen_mac64(asmcgen_mac64(asmcgen_lsl64((int64_t)t45, 32), p->c3, t23), p->c4, st->pf_vel), p->inertia, st->pf_acc) + asmcgen_lsl64(asmcgen_mulsgn64(t46, t34), 32), p->neg_c0, in_omega)); /* in range by construction */
         const int32_t t84 = (int32_t)(- (int64_t)p->torque_limit); /* in range by construction */
         const int32_t t85 = asmcgen_max_i32(t84, t47);
         const int32_t t86 = asmcgen_min_i32(p->torque_limit, t85);
         out->torque = t86;
-        const int32_t t228 = asmcgen_rsr64_hi(asmcgen_mul64(p->c21_m1, st->z) + asmcgen_mul64(p->c22, t86) + asmcgen_rsr64(asmcgen_mul64(p->c23, in_omega), 5)); /* in range by construction */
+        const int32_t t228 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mac64(asmcgen_rsr64(asmcgen_mul64(p->c23, in_omega), 5), p->c21_m1, st->z), p->c22, t86)); /* in range by construction */
         const int32_t t229 = asmcgen_add_sat32(st->z, t228 * 4);
         st->z = t229;
-        const int32_t t111 = asmcgen_rsr64_hi(asmcgen_rsr64(asmcgen_mul64(p->c10, in_force_ref), 1) + asmcgen_mul64(p->c7_m1, st->pf_pos) + asmcgen_mul64(p->c8, st->pf_acc) + asmcgen_mul64(p->c9, st->pf_vel)); /* in range by construction */
+        const int32_t t111 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mac64(asmcgen_mac64(asmcgen_rsr64(asmcgen_mul64(p->c10, in_force_ref), 1), p->c7_m1, st->pf_pos), p->c8, st->pf_acc), p->c9, st->pf_vel)); /* in range by construction */
         const int32_t t112 = asmcgen_rsr32_small(t111, 5);
         const int32_t t113 = asmcgen_add_sat32(st->pf_pos, t112);
-        const int32_t t136 = asmcgen_rsr64_hi(asmcgen_mul64(p->c11_m1, st->pf_vel) + asmcgen_mul64(p->c12, st->pf_acc) + asmcgen_mul64(p->c14, in_force_ref) + asmcgen_mul64(p->neg_c13, st->pf_pos)); /* in range by construction */
+        const int32_t t136 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mac64(asmcgen_mac64(asmcgen_mul64(p->c11_m1, st->pf_vel), p->c12, st->pf_acc), p->c14, in_force_ref), p->neg_c13, st->pf_pos)); /* in range by construction */
         const int32_t t137 = asmcgen_rsr32_small(t136, 4);
         const int32_t t138 = asmcgen_add_sat32(st->pf_vel, t137);
-        const int32_t t163 = asmcgen_rsr64_hi(asmcgen_mul64(p->c15_m1, st->pf_acc) + asmcgen_mul64(p->c18, in_force_ref) + asmcgen_mul64(p->neg_c16, st->pf_vel) + asmcgen_mul64(p->neg_c17, st->pf_pos)); /* in range by construction */
+        const int32_t t163 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mac64(asmcgen_mac64(asmcgen_mul64(p->c15_m1, st->pf_acc), p->c18, in_force_ref), p->neg_c16, st->pf_vel), p->neg_c17, st->pf_pos)); /* in range by construction */
         st->pf_pos = t113;
         st->pf_vel = t138;
         const int32_t t164 = asmcgen_rsr32_small(t163, 2);
@@ -224,6 +225,7 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
         if (t74) {
             out->status = status | ASMCGEN_STATUS_SATURATED;
         } else {
+            ASMCGEN_REREAD(st);
             const int32_t t52 = asmcgen_abs32(t30);
             const int32_t t209 = asmcgen_rsr64_hi(asmcgen_mul64(p->Ts, t23)); /* in range by construction */
             const int32_t t210 = asmcgen_rsr32_small(t209, 3);
@@ -232,7 +234,7 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
             const int32_t t172 = t21 - t17;
             const int32_t t173 = 0;
             const int32_t t174 = asmcgen_max_i32(t173, t172);
-            const int32_t t184 = asmcgen_rsr64_hi(asmcgen_mul64(p->c19, t174) + asmcgen_mul64(p->neg_c20, in_force)); /* in range by construction */
+            const int32_t t184 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mul64(p->c19, t174), p->neg_c20, in_force)); /* in range by construction */
             const int32_t t185 = asmcgen_add_sat32(st->trim, t184);
             const int32_t t170 = (int32_t)(- (int64_t)p->trim_max); /* in range by construction */
             const int32_t t186 = asmcgen_max_i32(t170, t185);
@@ -246,7 +248,7 @@ void asmc_dob_step(asmc_dob_state_t *st, const asmc_dob_input_t *in,
             const int32_t t242 = t52 - p->adapt_eps;
             const int32_t t243 = asmcgen_sgn_i32(t242);
             const int32_t t245 = asmcgen_rsr64_hi(asmcgen_mul64(p->adapt_rate, t52)); /* in range by construction */
-            const int32_t t250 = asmcgen_rsr64_hi(asmcgen_mul64(p->neg_leakage, st->k) + asmcgen_lsl64(asmcgen_mulsgn64(t245, t243), 33) + asmcgen_lsl64((int64_t)p->c24, 19)); /* in range by construction */
+            const int32_t t250 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_lsl64(asmcgen_mulsgn64(t245, t243), 33), p->neg_leakage, st->k) + asmcgen_lsl64((int64_t)p->c24, 19)); /* in range by construction */
             const int32_t t251 = asmcgen_rsr64_hi(asmcgen_mul64(p->Ts, t250)); /* in range by construction */
             const int32_t t253 = t236 ? t251 : p->Ts_adapt_eta;
             const int32_t t257 = asmcgen_add_sat32(st->k, t253 * 4);

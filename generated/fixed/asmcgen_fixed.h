@@ -107,6 +107,23 @@ static inline int32_t asmcgen_rsr32_small(int32_t x, unsigned s)
 #define ASMCGEN_THUMB1_ASM 1
 #endif
 
+/** ASMCGEN_REREAD(st): the state pointer passed through an empty assembly statement (no
+ *  instruction), so that the compiler reads the present state again from memory after it
+ *  instead of keeping every value it read before in a register, or on the stack, until its
+ *  last use. The generated step puts it at the top of a path after the supervisor's
+ *  decisions (codegen/backends/fixed/flow.py): a state read before the branch and again in
+ *  the path costs one load there instead of a register held across the branch (or a spill
+ *  and a reload). The same values: the pointer is unchanged, and nothing stores to the state
+ *  between the reads. With GCC and Clang off Thumb-1; on Thumb-1 (8 low registers, the
+ *  state's base must be one) keeping the pointer in a register cost more than it saved, and
+ *  with ASMCGEN_NO_ASM or another compiler it is nothing. */
+#if !defined(ASMCGEN_NO_ASM) && (defined(__GNUC__) || defined(__clang__)) && \
+    !(defined(__ARM_ARCH_ISA_THUMB) && (__ARM_ARCH_ISA_THUMB == 1))
+#define ASMCGEN_REREAD(ptr) __asm__("" : "+r"(ptr))
+#else
+#define ASMCGEN_REREAD(ptr) ((void)0)
+#endif
+
 #if defined(ASMCGEN_THUMB1_ASM)
 /* a = ah * 2^16 + al and b = bh * 2^16 + bl with al, bl in [0, 2^16) and ah, bh in
  * [-2^15, 2^15): a * b = ah*bh * 2^32 + (ah*bl + al*bh) * 2^16 + al*bl, where al*bl < 2^32
@@ -160,6 +177,53 @@ static inline int64_t asmcgen_mul64(int32_t a, int32_t b)
 #else
     return (int64_t)a * b;
 #endif
+}
+#endif
+
+/** acc + a * b, exactly: a product accumulated onto a 64-bit sum (the generated sums of
+ *  products are chains of it, the first term their start).
+ *  Scaling and overflow: the product's, and the sum's: the generator sizes every
+ *  accumulator so that no partial sum leaves int64. On Thumb-1 (ASMCGEN_THUMB1_ASM) the
+ *  four MULS partial products of asmcgen_mul64 go onto the accumulator as they come: the
+ *  product never exists as a 64-bit value of its own, which the compiler would otherwise
+ *  keep in a register pair (or on the stack) next to the accumulator. 19 instructions, the
+ *  same as asmcgen_mul64 and its 64-bit addition; 7 low registers (the accumulator's pair,
+ *  the consumed copies x and y, scratch t, u, v), as there. */
+#if defined(ASMCGEN_THUMB1_ASM)
+__attribute__((always_inline)) static inline int64_t asmcgen_mac64(int64_t acc, int32_t a,
+                                                                   int32_t b)
+{
+    int32_t x = a, y = b, t, u, v;
+    __asm__(".syntax unified\n\t"
+            "uxth  %[t], %[x]\n\t"              /* t = al */
+            "asrs  %[x], %[x], #16\n\t"         /* x = ah */
+            "uxth  %[u], %[y]\n\t"              /* u = bl */
+            "asrs  %[y], %[y], #16\n\t"         /* y = bh */
+            "movs  %[v], %[t]\n\t"              /* v = al */
+            "muls  %[t], %[u], %[t]\n\t"        /* t = al * bl */
+            "muls  %[u], %[x], %[u]\n\t"        /* u = ah * bl */
+            "muls  %[x], %[y], %[x]\n\t"        /* x = ah * bh */
+            "muls  %[y], %[v], %[y]\n\t"        /* y = al * bh */
+            "adds  %Q[acc], %Q[acc], %[t]\n\t"
+            "adcs  %R[acc], %R[acc], %[x]\n\t"  /* acc += ah*bh * 2^32 + al*bl */
+            "lsls  %[v], %[u], #16\n\t"
+            "asrs  %[u], %[u], #16\n\t"
+            "adds  %Q[acc], %Q[acc], %[v]\n\t"
+            "adcs  %R[acc], %R[acc], %[u]\n\t"  /* + ah*bl * 2^16 */
+            "lsls  %[v], %[y], #16\n\t"
+            "asrs  %[y], %[y], #16\n\t"
+            "adds  %Q[acc], %Q[acc], %[v]\n\t"
+            "adcs  %R[acc], %R[acc], %[y]"      /* + al*bh * 2^16 */
+            : [acc] "+l"(acc), [t] "=&l"(t), [u] "=&l"(u), [v] "=&l"(v), [x] "+l"(x),
+              [y] "+l"(y)
+            :
+            : "cc");
+    return acc;
+}
+#else
+static inline int64_t asmcgen_mac64(int64_t acc, int32_t a, int32_t b)
+{
+    return acc + asmcgen_mul64(a, b);
 }
 #endif
 
@@ -247,6 +311,70 @@ static inline int64_t asmcgen_mul64_c16s(int32_t c, int32_t x, unsigned s)
 static inline int64_t asmcgen_mul64_c16(int32_t c, int32_t x)
 {
     return asmcgen_mul64_c16s(c, x, 16u);
+}
+#endif
+
+/** acc + c16 * x * 2^16 and acc + c16 * x * 2^s (0 <= s <= 15, a constant), exactly: the
+ *  16-bit coefficient's product accumulated, as asmcgen_mac64 does for asmcgen_mul64.
+ *  Scaling and overflow: the product's and the sum's (asmcgen_mac64). On Thumb-1 the two
+ *  MULS products go onto the accumulator as they come: 10 and 13 instructions (those of
+ *  the product and its 64-bit addition), 5 low registers instead of 6. */
+#if defined(ASMCGEN_THUMB1_ASM)
+__attribute__((always_inline)) static inline int64_t asmcgen_mac64_c16(int64_t acc, int32_t c,
+                                                                       int32_t x)
+{
+    int32_t k = c, y = x, t;
+    __asm__(".syntax unified\n\t"
+            "sxth  %[k], %[k]\n\t"              /* k = c16 */
+            "uxth  %[t], %[y]\n\t"              /* t = xl */
+            "asrs  %[y], %[y], #16\n\t"         /* y = xh */
+            "muls  %[t], %[k], %[t]\n\t"        /* t = pl = c16 * xl */
+            "muls  %[y], %[k], %[y]\n\t"        /* y = ph = c16 * xh */
+            "lsls  %[k], %[t], #16\n\t"
+            "asrs  %[t], %[t], #16\n\t"
+            "adds  %Q[acc], %Q[acc], %[k]\n\t"
+            "adcs  %R[acc], %R[acc], %[t]\n\t"  /* acc += pl * 2^16 */
+            "adds  %R[acc], %R[acc], %[y]"      /* + ph * 2^32 */
+            : [acc] "+l"(acc), [k] "+l"(k), [y] "+l"(y), [t] "=&l"(t)
+            :
+            : "cc");
+    return acc;
+}
+/* a macro, as asmcgen_mul64_c16s; its locals are numbered (__COUNTER__) so that the chain
+ * of a sum, each call the accumulator of the next, declares no name twice in nested scopes
+ * (and, prefixed, none of the step's) */
+#define asmcgen_mac64_c16s(acc, c, x, s) ASMCGEN_MAC64_C16S_((acc), (c), (x), s, __COUNTER__)
+#define ASMCGEN_MAC64_C16S_(acc, c, x, s, n) ASMCGEN_MAC64_C16S_N(acc, c, x, s, n)
+#define ASMCGEN_MAC64_C16S_N(acc, c, x, s, n) (__extension__({                          \
+    int64_t asmcgen_a##n = (acc);                                                       \
+    int32_t asmcgen_k##n = (c), asmcgen_y##n = (x), asmcgen_t##n;                       \
+    __asm__(".syntax unified\n\t"                                                       \
+            "sxth  %[k], %[k]\n\t"                  /* k = c16 */                       \
+            "uxth  %[t], %[y]\n\t"                  /* t = xl */                        \
+            "asrs  %[y], %[y], #16\n\t"             /* y = xh */                        \
+            "muls  %[t], %[k], %[t]\n\t"            /* t = pl = c16 * xl */             \
+            "muls  %[y], %[k], %[y]\n\t"            /* y = ph = c16 * xh */             \
+            "lsls  %[k], %[t], %[s0]\n\t"           /* (k, t) = pl * 2^s */             \
+            "asrs  %[t], %[t], %[s32]\n\t"                                              \
+            "adds  %Q[a], %Q[a], %[k]\n\t"                                              \
+            "adcs  %R[a], %R[a], %[t]\n\t"                                              \
+            "lsls  %[k], %[y], %[s16]\n\t"          /* (k, y) = ph * 2^(16+s) */        \
+            "asrs  %[y], %[y], %[r16]\n\t"                                              \
+            "adds  %Q[a], %Q[a], %[k]\n\t"                                              \
+            "adcs  %R[a], %R[a], %[y]"                                                  \
+            : [a] "+l"(asmcgen_a##n), [k] "+l"(asmcgen_k##n),                           \
+              [y] "+l"(asmcgen_y##n), [t] "=&l"(asmcgen_t##n)                           \
+            : [s0] "I"(s), [s32] "I"(32 - (s)), [s16] "I"(16 + (s)), [r16] "I"(16 - (s)) \
+            : "cc");                                                                    \
+    asmcgen_a##n; }))
+#else
+static inline int64_t asmcgen_mac64_c16s(int64_t acc, int32_t c, int32_t x, unsigned s)
+{
+    return acc + asmcgen_mul64_c16s(c, x, s);
+}
+static inline int64_t asmcgen_mac64_c16(int64_t acc, int32_t c, int32_t x)
+{
+    return acc + asmcgen_mul64_c16(c, x);
 }
 #endif
 

@@ -163,23 +163,24 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
         out->torque = t72;
         out->status = status | ASMCGEN_STATUS_ENCODER_FAULT;
     } else {
+        ASMCGEN_REREAD(st);
         st->th_prev = in_theta;
         const int32_t t24 = asmcgen_rsr32_small(in_omega, 1);
         const int32_t t23 = asmcgen_rsr32(st->pf_vel, 1);
         const int32_t t25 = t23 - t24;
         const int32_t t32 = asmcgen_rsr32(st->xi, 6);
-        const int32_t t33 = asmcgen_rsr64_hi(asmcgen_lsl64((int64_t)t32, 32) + asmcgen_mul64(p->kd, t25) + asmcgen_mul64(p->kp, t21)); /* in range by construction */
+        const int32_t t33 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mac64(asmcgen_lsl64((int64_t)t32, 32), p->kd, t25), p->kp, t21)); /* in range by construction */
         const int32_t t69 = (int32_t)(- (int64_t)p->torque_limit_q17); /* in range by construction */
         const int32_t t70 = asmcgen_max_i32(t33, t69);
         const int32_t t71 = asmcgen_min_i32(p->torque_limit_q17, t70);
         out->torque = t71;
-        const int32_t t91 = asmcgen_rsr64_hi(asmcgen_mul64(p->c1_m1, st->pf_pos) + asmcgen_mul64(p->c2, st->pf_acc) + asmcgen_mul64(p->c3, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c4, in_force_ref), 1)); /* in range by construction */
+        const int32_t t91 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mac64(asmcgen_mac64(asmcgen_rsr64(asmcgen_mul64(p->c4, in_force_ref), 1), p->c1_m1, st->pf_pos), p->c2, st->pf_acc), p->c3, st->pf_vel)); /* in range by construction */
         const int32_t t92 = asmcgen_rsr32_small(t91, 5);
         const int32_t t93 = asmcgen_add_sat32(st->pf_pos, t92);
-        const int32_t t116 = asmcgen_rsr64_hi(asmcgen_mul64(p->c5_m1, st->pf_vel) + asmcgen_mul64(p->c6, st->pf_acc) + asmcgen_mul64(p->c8, in_force_ref) + asmcgen_mul64(p->neg_c7, st->pf_pos)); /* in range by construction */
+        const int32_t t116 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mac64(asmcgen_mac64(asmcgen_mul64(p->c5_m1, st->pf_vel), p->c6, st->pf_acc), p->c8, in_force_ref), p->neg_c7, st->pf_pos)); /* in range by construction */
         const int32_t t117 = asmcgen_rsr32_small(t116, 4);
         const int32_t t118 = asmcgen_add_sat32(st->pf_vel, t117);
-        const int32_t t143 = asmcgen_rsr64_hi(asmcgen_mul64(p->c12, in_force_ref) + asmcgen_mul64(p->c9_m1, st->pf_acc) + asmcgen_mul64(p->neg_c10, st->pf_vel) + asmcgen_mul64(p->neg_c11, st->pf_pos)); /* in range by construction */
+        const int32_t t143 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mac64(asmcgen_mac64(asmcgen_mul64(p->c12, in_force_ref), p->c9_m1, st->pf_acc), p->neg_c10, st->pf_vel), p->neg_c11, st->pf_pos)); /* in range by construction */
         st->pf_pos = t93;
         st->pf_vel = t118;
         const int32_t t144 = asmcgen_rsr32_small(t143, 2);
@@ -190,13 +191,14 @@ void pid_step(pid_state_t *st, const pid_input_t *in,
         if (t60) {
             out->status = status | ASMCGEN_STATUS_SATURATED;
         } else {
+            ASMCGEN_REREAD(st);
             const int32_t t190 = asmcgen_rsr64_hi(asmcgen_mul64(p->c15, t21)); /* in range by construction */
             const int32_t t191 = asmcgen_add_sat32(st->xi, t190);
             const int32_t t15 = asmcgen_rsr32(st->trim, 3);
             const int32_t t152 = t19 - t15;
             const int32_t t153 = 0;
             const int32_t t154 = asmcgen_max_i32(t153, t152);
-            const int32_t t164 = asmcgen_rsr64_hi(asmcgen_mul64(p->c13, t154) + asmcgen_mul64(p->neg_c14, in_force)); /* in range by construction */
+            const int32_t t164 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mul64(p->c13, t154), p->neg_c14, in_force)); /* in range by construction */
             const int32_t t165 = asmcgen_add_sat32(st->trim, t164);
             const int32_t t150 = (int32_t)(- (int64_t)p->trim_max); /* in range by construction */
             const int32_t t166 = asmcgen_max_i32(t150, t165);

@@ -165,20 +165,21 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
         out->torque = t78;
         out->status = status | ASMCGEN_STATUS_ENCODER_FAULT;
     } else {
+        ASMCGEN_REREAD(st);
         st->th_prev = in_theta;
         const int32_t t38 = asmcgen_rsr32(st->xi, 6);
-        const int32_t t39 = asmcgen_rsr64_hi(asmcgen_lsl64((int64_t)t38, 32) + asmcgen_mul64(p->c0, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_mul64(p->kp, t21) + asmcgen_mul64(p->neg_kd, in_omega)); /* in range by construction */
+        const int32_t t39 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mac64(asmcgen_mac64(asmcgen_mac64(asmcgen_lsl64((int64_t)t38, 32), p->c0, st->pf_vel), p->inertia, st->pf_acc), p->kp, t21), p->neg_kd, in_omega)); /* in range by construction */
         const int32_t t75 = (int32_t)(- (int64_t)p->torque_limit_q17); /* in range by construction */
         const int32_t t76 = asmcgen_max_i32(t39, t75);
         const int32_t t77 = asmcgen_min_i32(p->torque_limit_q17, t76);
         out->torque = t77;
-        const int32_t t97 = asmcgen_rsr64_hi(asmcgen_mul64(p->c2_m1, st->pf_pos) + asmcgen_mul64(p->c3, st->pf_acc) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c5, in_force_ref), 1)); /* in range by construction */
+        const int32_t t97 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mac64(asmcgen_mac64(asmcgen_rsr64(asmcgen_mul64(p->c5, in_force_ref), 1), p->c2_m1, st->pf_pos), p->c3, st->pf_acc), p->c4, st->pf_vel)); /* in range by construction */
         const int32_t t98 = asmcgen_rsr32_small(t97, 5);
         const int32_t t99 = asmcgen_add_sat32(st->pf_pos, t98);
-        const int32_t t122 = asmcgen_rsr64_hi(asmcgen_mul64(p->c6_m1, st->pf_vel) + asmcgen_mul64(p->c7, st->pf_acc) + asmcgen_mul64(p->c9, in_force_ref) + asmcgen_mul64(p->neg_c8, st->pf_pos)); /* in range by construction */
+        const int32_t t122 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mac64(asmcgen_mac64(asmcgen_mul64(p->c6_m1, st->pf_vel), p->c7, st->pf_acc), p->c9, in_force_ref), p->neg_c8, st->pf_pos)); /* in range by construction */
         const int32_t t123 = asmcgen_rsr32_small(t122, 4);
         const int32_t t124 = asmcgen_add_sat32(st->pf_vel, t123);
-        const int32_t t149 = asmcgen_rsr64_hi(asmcgen_mul64(p->c10_m1, st->pf_acc) + asmcgen_mul64(p->c13, in_force_ref) + asmcgen_mul64(p->neg_c11, st->pf_vel) + asmcgen_mul64(p->neg_c12, st->pf_pos)); /* in range by construction */
+        const int32_t t149 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mac64(asmcgen_mac64(asmcgen_mul64(p->c10_m1, st->pf_acc), p->c13, in_force_ref), p->neg_c11, st->pf_vel), p->neg_c12, st->pf_pos)); /* in range by construction */
         st->pf_pos = t99;
         st->pf_vel = t124;
         const int32_t t150 = asmcgen_rsr32_small(t149, 2);
@@ -189,13 +190,14 @@ void pid_ff_step(pid_ff_state_t *st, const pid_ff_input_t *in,
         if (t66) {
             out->status = status | ASMCGEN_STATUS_SATURATED;
         } else {
+            ASMCGEN_REREAD(st);
             const int32_t t196 = asmcgen_rsr64_hi(asmcgen_mul64(p->c16, t21)); /* in range by construction */
             const int32_t t197 = asmcgen_add_sat32(st->xi, t196);
             const int32_t t15 = asmcgen_rsr32(st->trim, 3);
             const int32_t t158 = t19 - t15;
             const int32_t t159 = 0;
             const int32_t t160 = asmcgen_max_i32(t159, t158);
-            const int32_t t170 = asmcgen_rsr64_hi(asmcgen_mul64(p->c14, t160) + asmcgen_mul64(p->neg_c15, in_force)); /* in range by construction */
+            const int32_t t170 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mul64(p->c14, t160), p->neg_c15, in_force)); /* in range by construction */
             const int32_t t171 = asmcgen_add_sat32(st->trim, t170);
             const int32_t t156 = (int32_t)(- (int64_t)p->trim_max); /* in range by construction */
             const int32_t t172 = asmcgen_max_i32(t156, t171);

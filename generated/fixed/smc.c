@@ -132,7 +132,7 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
     out->error = t21;
     const int32_t t26 = asmcgen_rsr32(st->pf_vel, 6);
     const int32_t t27 = asmcgen_rsr32_small(in_omega, 6);
-    const int32_t t28 = asmcgen_rsr64_hi(asmcgen_lsl64((int64_t)t26, 32) - asmcgen_lsl64((int64_t)t27, 32) + asmcgen_mul64(p->c1, st->ie) + asmcgen_mul64(p->c2, t21)); /* in range by construction */
+    const int32_t t28 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mac64(asmcgen_lsl64((int64_t)t26, 32) - asmcgen_lsl64((int64_t)t27, 32), p->c1, st->ie), p->c2, t21)); /* in range by construction */
     out->s = t28;
     const int32_t t45 = asmcgen_rsr32_small(in_force, 1);
     const int32_t t46 = asmcgen_rsr32_small(in_force_ref, 1);
@@ -171,20 +171,21 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
         out->torque = t83;
         out->status = status | ASMCGEN_STATUS_ENCODER_FAULT;
     } else {
+        ASMCGEN_REREAD(st);
         st->th_prev = in_theta;
         const int32_t t34 = asmcgen_sgn_i32(t28);
-        const int32_t t44 = asmcgen_rsr64_hi(asmcgen_mul64(p->c0, in_omega) + asmcgen_mul64(p->c3, t21) + asmcgen_mul64(p->c4, st->pf_vel) + asmcgen_mul64(p->inertia, st->pf_acc) + asmcgen_lsl64(asmcgen_mulsgn64(p->k_sw, t34), 32)); /* in range by construction */
+        const int32_t t44 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mac64(asmcgen_mac64(asmcgen_mac64(asmcgen_lsl64(asmcgen_mulsgn64(p->k_sw, t34), 32), p->c0, in_omega), p->c3, t21), p->c4, st->pf_vel), p->inertia, st->pf_acc)); /* in range by construction */
         const int32_t t80 = (int32_t)(- (int64_t)p->torque_limit); /* in range by construction */
         const int32_t t81 = asmcgen_max_i32(t80, t44);
         const int32_t t82 = asmcgen_min_i32(p->torque_limit, t81);
         out->torque = t82;
-        const int32_t t102 = asmcgen_rsr64_hi(asmcgen_mul64(p->c6_m1, st->pf_pos) + asmcgen_mul64(p->c7, st->pf_acc) + asmcgen_mul64(p->c8, st->pf_vel) + asmcgen_rsr64(asmcgen_mul64(p->c9, in_force_ref), 1)); /* in range by construction */
+        const int32_t t102 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mac64(asmcgen_mac64(asmcgen_rsr64(asmcgen_mul64(p->c9, in_force_ref), 1), p->c6_m1, st->pf_pos), p->c7, st->pf_acc), p->c8, st->pf_vel)); /* in range by construction */
         const int32_t t103 = asmcgen_rsr32_small(t102, 5);
         const int32_t t104 = asmcgen_add_sat32(st->pf_pos, t103);
-        const int32_t t127 = asmcgen_rsr64_hi(asmcgen_mul64(p->c10_m1, st->pf_vel) + asmcgen_mul64(p->c11, st->pf_acc) + asmcgen_mul64(p->c13, in_force_ref) + asmcgen_mul64(p->neg_c12, st->pf_pos)); /* in range by construction */
+        const int32_t t127 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mac64(asmcgen_mac64(asmcgen_mul64(p->c10_m1, st->pf_vel), p->c11, st->pf_acc), p->c13, in_force_ref), p->neg_c12, st->pf_pos)); /* in range by construction */
         const int32_t t128 = asmcgen_rsr32_small(t127, 4);
         const int32_t t129 = asmcgen_add_sat32(st->pf_vel, t128);
-        const int32_t t154 = asmcgen_rsr64_hi(asmcgen_mul64(p->c14_m1, st->pf_acc) + asmcgen_mul64(p->c17, in_force_ref) + asmcgen_mul64(p->neg_c15, st->pf_vel) + asmcgen_mul64(p->neg_c16, st->pf_pos)); /* in range by construction */
+        const int32_t t154 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mac64(asmcgen_mac64(asmcgen_mul64(p->c14_m1, st->pf_acc), p->c17, in_force_ref), p->neg_c15, st->pf_vel), p->neg_c16, st->pf_pos)); /* in range by construction */
         st->pf_pos = t104;
         st->pf_vel = t129;
         const int32_t t155 = asmcgen_rsr32_small(t154, 2);
@@ -195,6 +196,7 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
         if (t70) {
             out->status = status | ASMCGEN_STATUS_SATURATED;
         } else {
+            ASMCGEN_REREAD(st);
             const int32_t t200 = asmcgen_rsr64_hi(asmcgen_mul64(p->Ts, t21)); /* in range by construction */
             const int32_t t201 = asmcgen_rsr32_small(t200, 3);
             const int32_t t202 = asmcgen_add_sat32(st->ie, t201);
@@ -206,7 +208,7 @@ void smc_step(smc_state_t *st, const smc_input_t *in,
             const int32_t t163 = t19 - t15;
             const int32_t t164 = 0;
             const int32_t t165 = asmcgen_max_i32(t164, t163);
-            const int32_t t175 = asmcgen_rsr64_hi(asmcgen_mul64(p->c18, t165) + asmcgen_mul64(p->neg_c19, in_force)); /* in range by construction */
+            const int32_t t175 = asmcgen_rsr64_hi(asmcgen_mac64(asmcgen_mul64(p->c18, t165), p->neg_c19, in_force)); /* in range by construction */
             const int32_t t176 = asmcgen_add_sat32(st->trim, t175);
             const int32_t t161 = (int32_t)(- (int64_t)p->trim_max); /* in range by construction */
             const int32_t t177 = asmcgen_max_i32(t161, t176);

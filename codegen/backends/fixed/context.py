@@ -62,6 +62,31 @@ def _mul_c16(c: str, x: str, f: int, acc: int) -> tuple[str, int]:
     return f"asmcgen_mul64_c16({c}, {x})", f + 16
 
 
+_PRODUCT = re.compile(r"asmcgen_mul64((?:_c16s?)?)\(([^()]*)\)")
+
+
+def _accumulate(parts: list[tuple[str, str]]) -> str:
+    """A 64-bit sum as one accumulator: its first term (a term that is not a product that
+    lands unshifted on the accumulator, if there is one: the start costs no multiply-
+    accumulate), then each such product added onto it by ``asmcgen_mac64`` in turn
+    (``asmcgen_mac64_c16``, ``_c16s`` for a 16-bit coefficient's), the other terms by ``+``
+    and ``-`` in their place. The same exact sum (integer addition is
+    associative, and no partial sum leaves int64: the generator's bound is on every partial
+    sum), computed so that no product is a 64-bit value of its own (fixed.h.j2)."""
+    def mac(sign: str, expr: str) -> re.Match | None:
+        return _PRODUCT.fullmatch(expr) if sign == "+" else None
+
+    start = next((i for i, (s, e) in enumerate(parts) if not mac(s, e)), 0)
+    sign, acc = parts[start]
+    acc = acc if sign == "+" else f"- {acc}"
+    for i, (sign, expr) in enumerate(parts):
+        if i == start:
+            continue
+        m = mac(sign, expr)
+        acc = f"asmcgen_mac64{m.group(1)}({acc}, {m.group(2)})" if m else f"{acc} {sign} {expr}"
+    return acc
+
+
 def _sum_statement(n: Node, g) -> str:
     """A sum in int64 (products exact, one accumulator) or, when no partial sum can leave
     int32 (the generator's bound), in int32."""
@@ -98,8 +123,11 @@ def _sum_statement(n: Node, g) -> str:
         elif f < n.acc_frac:
             expr = f"{expr} * {1 << (n.acc_frac - f)}"
         parts.append(("-" if sign < 0 else "+", expr))
-    acc = " ".join(f"{s} {e}" for s, e in parts)
-    acc = acc[2:] if acc.startswith("+ ") else acc
+    if wide:
+        acc = _accumulate(parts)
+    else:
+        acc = " ".join(f"{s} {e}" for s, e in parts)
+        acc = acc[2:] if acc.startswith("+ ") else acc
     if not wide:
         value = acc if n.acc_frac == n.frac else _rsr32(acc, n.mag, n.acc_frac - n.frac)
         return f"const int32_t {n.id} = {value};"

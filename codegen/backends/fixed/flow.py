@@ -14,6 +14,10 @@ from codegen.flow import Block, Known, plan
 from codegen.status import FLAG_MACROS
 
 _STATE = re.compile(r"\bst->(\w+)")
+# at the top of a path that reads the present state (asmcgen_fixed.h): the state is read
+# from memory again there, not kept in registers or on the stack from before the branch
+REREAD = "ASMCGEN_REREAD(st);"
+_STORE = re.compile(r"^\s*st->\w+ = ")  # a line's store target, not a read
 
 
 def _deps(n: Node) -> list[str]:
@@ -235,9 +239,13 @@ def flow_body(prog: FixedProgram, gates: Sequence[str],
         placed = placed | set(mine)
         if b.gate is None:
             folded = {t for k, t, _ in placed if k == "flag"}
-            return lines + [ind + _status(b, prog, folded)]
-        return (lines + [f"{ind}if ({b.gate}) {{"]
-                + emit(b.then, placed, defined, depth + 1) + [f"{ind}}} else {{"]
-                + emit(b.orelse, placed, defined, depth + 1) + [f"{ind}}}"])
+            lines = lines + [ind + _status(b, prog, folded)]
+        else:
+            lines = (lines + [f"{ind}if ({b.gate}) {{"]
+                     + emit(b.then, placed, defined, depth + 1) + [f"{ind}}} else {{"]
+                     + emit(b.orelse, placed, defined, depth + 1) + [f"{ind}}}"])
+        if depth and any(_STATE.search(_STORE.sub("", x)) for x in lines):
+            lines = [ind + REREAD] + lines  # a path that reads the present state
+        return lines
 
     return emit(tree, set(), set(), 0)
