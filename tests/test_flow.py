@@ -109,6 +109,40 @@ def test_supervisor_decision_taken_once(drops, numeric):
     assert stored <= {"f_prev", "anchor", "dev_count"}  # the supervisor's own registers
 
 
+def _paths(step: str) -> list[list[str]]:
+    """The lines of each path after a gate of a fixed step (nested paths' lines included)."""
+    body = step[step.index("/* Outputs from the present state"):]
+    paths, open_ = [], []
+    for line in body.splitlines():
+        text = line.strip()
+        if text in ("}", "} else {") and open_:
+            paths.append(open_.pop())
+        for path in open_:
+            path.append(text)
+        if text == "} else {" or (text.startswith("if (t") and text.endswith("{")):
+            open_.append([])
+    return paths
+
+
+def test_paths_that_read_the_state_read_it_again(drops):
+    """A path after a gate that reads the present state starts with ASMCGEN_REREAD(st) (the
+    state loaded again there, not held from before the branch); a path that only stores, or
+    reads no state, has none; the macro is no instruction where it is defined away."""
+    for name in ("pid", "smc", "asmc_dob"):
+        step = _step_text(drops["fixed"], name)
+        paths = _paths(step)
+        assert len(paths) == 4, name  # hold and update, saturated and not
+        for path in paths:
+            reads = any(re.search(r"\bst->\w+", re.sub(r"^st->\w+ = ", "", line))
+                        for line in path)
+            assert (path[0] == "ASMCGEN_REREAD(st);") == reads, (name, path)
+        assert any(p[0] == "ASMCGEN_REREAD(st);" for p in paths), name
+        assert "ASMCGEN_REREAD" not in step[:step.index("if (t")], name
+    header = (drops["fixed"] / "asmcgen_fixed.h").read_text()
+    assert '#define ASMCGEN_REREAD(ptr) __asm__("" : "+r"(ptr))' in header
+    assert "#define ASMCGEN_REREAD(ptr) ((void)0)" in header
+
+
 # -- --params const -------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def const_built(params, tmp_path_factory):

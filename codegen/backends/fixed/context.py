@@ -70,9 +70,9 @@ def _accumulate(parts: list[tuple[str, str]]) -> str:
     lands unshifted on the accumulator, if there is one: the start costs no multiply-
     accumulate), then each such product added onto it by ``asmcgen_mac64`` in turn
     (``asmcgen_mac64_c16``, ``_c16s`` for a 16-bit coefficient's), the other terms by ``+``
-    and ``-`` in their place. The same exact sum (integer addition is
-    associative, and no partial sum leaves int64: the generator's bound is on every partial
-    sum), computed so that no product is a 64-bit value of its own (fixed.h.j2)."""
+    and ``-`` in their place. The same exact sum (integer addition is associative, and no
+    partial sum leaves int64: the generator's bound is the sum of the terms' magnitudes),
+    computed so that no product is a 64-bit value of its own (fixed.h.j2)."""
     def mac(sign: str, expr: str) -> re.Match | None:
         return _PRODUCT.fullmatch(expr) if sign == "+" else None
 
@@ -123,14 +123,12 @@ def _sum_statement(n: Node, g) -> str:
         elif f < n.acc_frac:
             expr = f"{expr} * {1 << (n.acc_frac - f)}"
         parts.append(("-" if sign < 0 else "+", expr))
-    if wide:
-        acc = _accumulate(parts)
-    else:
+    if not wide:
         acc = " ".join(f"{s} {e}" for s, e in parts)
         acc = acc[2:] if acc.startswith("+ ") else acc
-    if not wide:
         value = acc if n.acc_frac == n.frac else _rsr32(acc, n.mag, n.acc_frac - n.frac)
         return f"const int32_t {n.id} = {value};"
+    acc = _accumulate(parts)
     value = _align64("(" + acc + ")", n.acc_frac, n.frac)
     if n.sat:
         return f"const int32_t {n.id} = asmcgen_sat32({value});"

@@ -1,7 +1,9 @@
 """The fixed-point step as C statements in flow structure (``codegen.flow``): the integer
 program's nodes specialised to each outcome of the law's gates (a selection on a known
 condition is the branch it picks, a held state its present value: no store), and the
-stores of each path placed as early as they can be, so that fewer values stay live.
+stores of each path placed as early as they can be, so that fewer values stay live. A path
+that reads the present state starts with ``ASMCGEN_REREAD(st);`` (asmcgen_fixed.h): the
+compiler loads the state again where the path uses it instead of holding what it read above.
 """
 from __future__ import annotations
 
