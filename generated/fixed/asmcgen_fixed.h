@@ -113,8 +113,9 @@ static inline int32_t asmcgen_rsr32_small(int32_t x, unsigned s)
  *  last use. The generated step puts it at the top of a path after the supervisor's
  *  decisions (codegen/backends/fixed/flow.py): a state read before the branch and again in
  *  the path costs one load there instead of a register held across the branch (or a spill
- *  and a reload). The same values: the pointer is unchanged, and nothing stores to the state
- *  between the reads. With GCC and Clang off Thumb-1; on Thumb-1 (8 low registers, the
+ *  and a reload). The same values: the pointer is unchanged, and the step stores a state only
+ *  once nothing reads its present value any more, so a read after the branch finds what a
+ *  read before it found. With GCC and Clang off Thumb-1; on Thumb-1 (8 low registers, the
  *  state's base must be one) keeping the pointer in a register cost more than it saved, and
  *  with ASMCGEN_NO_ASM or another compiler it is nothing. */
 #if !defined(ASMCGEN_NO_ASM) && (defined(__GNUC__) || defined(__clang__)) && \
@@ -188,7 +189,8 @@ static inline int64_t asmcgen_mul64(int32_t a, int32_t b)
  *  product never exists as a 64-bit value of its own, which the compiler would otherwise
  *  keep in a register pair (or on the stack) next to the accumulator. 19 instructions, the
  *  same as asmcgen_mul64 and its 64-bit addition; 7 low registers (the accumulator's pair,
- *  the consumed copies x and y, scratch t, u, v), as there. */
+ *  the consumed copies x and y, scratch t, u, v), as asmcgen_mul64 next to a live
+ *  accumulator. */
 #if defined(ASMCGEN_THUMB1_ASM)
 __attribute__((always_inline)) static inline int64_t asmcgen_mac64(int64_t acc, int32_t a,
                                                                    int32_t b)
