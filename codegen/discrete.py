@@ -261,17 +261,55 @@ def _canonical(expr: sp.Expr) -> sp.Expr:
 
 
 def rebuilt(expr: sp.Basic, args) -> sp.Basic:
-    """``expr`` with new ``args``: itself when none changed; a Min, Max or comparison without
-    SymPy's attempt to decide it (``_find_localzeros``, ``is_ge``: symbolic comparisons
-    through the assumptions that cost milliseconds per node and decide nothing among the
-    signals and parameters of a law, real symbols whose order no assumption fixes), the rest
-    evaluated."""
+    """``expr`` with new ``args``: itself when none changed; a Min, Max, comparison, Abs or
+    sign without SymPy's attempt to decide it (``_find_localzeros``, ``is_ge``, the sign of
+    the argument: queries through the assumptions that cost milliseconds per node and decide
+    nothing among the signals and parameters of a law, real symbols whose order and sign no
+    assumption fixes), the rest evaluated."""
     args = list(args)
     if all(a is b for a, b in zip(args, expr.args)):
         return expr
-    if isinstance(expr, (sp.Min, sp.Max, sp.core.relational.Relational)):
+    if isinstance(expr, (sp.Min, sp.Max, sp.Abs, sp.sign, sp.core.relational.Relational)):
         return expr.func(*args, evaluate=False)
     return expr.func(*args)
+
+
+def _held(cls: type) -> type:
+    """A subclass of the lattice ``cls`` (Min, Max) that is built unevaluated, with the same
+    name: the same hash, sort key and printed form, so that ``sympy.cse`` orders and shares
+    its nodes exactly as it does the originals'."""
+
+    def __new__(kind, *args, **options):
+        options["evaluate"] = False
+        return cls.__new__(kind, *args, **options)
+
+    return type(cls.__name__, (cls,), {"__new__": __new__, "__module__": __name__})
+
+
+_HELD = {sp.Min: _held(sp.Min), sp.Max: _held(sp.Max)}
+_UNHELD = {v: k for k, v in _HELD.items()}
+
+
+def _retyped(expr: sp.Basic, table: Mapping[type, type]) -> sp.Basic:
+    """``expr`` with every node of a type in ``table`` rebuilt, unevaluated, as its image."""
+    if not expr.args:
+        return expr
+    args = [_retyped(a, table) for a in expr.args]
+    kind = table.get(type(expr))
+    if kind is not None:
+        return kind(*args, evaluate=False)
+    return rebuilt(expr, args)
+
+
+def held_cse(exprs: Sequence[sp.Basic], **options):
+    """``sympy.cse(exprs, **options)`` with the same result, without its cost on a clamp:
+    cse rebuilds every node whose arguments it replaced, and a rebuilt Min or Max is
+    evaluated (``_find_localzeros``: pairwise comparisons through the assumptions, most of
+    the cost of a derivation, that decide nothing among the real symbols of a law; see
+    :func:`rebuilt`). Here they are rebuilt unevaluated (:func:`_held`), then turned back."""
+    repl, reduced = sp.cse([_retyped(e, _HELD) for e in exprs], **options)
+    return ([(s, _retyped(e, _UNHELD)) for s, e in repl],
+            [_retyped(e, _UNHELD) for e in reduced])
 
 
 def substituted(expr: sp.Basic, rule: Mapping[sp.Basic, sp.Basic]) -> sp.Basic:
@@ -367,7 +405,11 @@ def _tustin(syms: tuple[sp.Symbol, ...], derivatives: tuple[sp.Expr, ...],
     new = [sp.Symbol(f"{x.name}__new", real=True) for x in syms]
     eqs = [n - x - Ts / 2 * (d + d.subs(dict(zip(syms, new)), simultaneous=True))
            for n, x, d in zip(new, syms, derivatives)]
-    sol = sp.solve(eqs, new, dict=True)[0]
+    # simplify=False: the solution is expanded below, simplifying it first gives the same
+    # terms; check=False: no test of the solution against the symbols' assumptions (that it is
+    # real: undecidable for real parameters, so it never excludes it). Together most of the
+    # cost of solve.
+    sol = sp.solve(eqs, new, dict=True, simplify=False, check=False)[0]
     return tuple(sp.expand(sol[n]) for n in new)
 
 
@@ -410,8 +452,8 @@ def discretise(law: ContinuousLaw, method: str, sample_time_s: float,
     hoisted = [(sym, hoist(expand_all(expr))) for sym, expr in named]
     # State updates refer to outputs (applied torque, saturation flag) by their names, so the
     # outputs are assigned first and the state updates read them.
-    repl, reduced = sp.cse([e for _, e in hoisted],
-                           symbols=sp.numbered_symbols("w", real=True), order="canonical")
+    repl, reduced = held_cse([e for _, e in hoisted],
+                             symbols=sp.numbered_symbols("w", real=True), order="canonical")
     step = _dependency_order(list(repl) + [(sym, e) for (sym, _), e in zip(hoisted, reduced)])
 
     reset = [(sp.Symbol(s.signal.name, real=True), hoist(expand_all(s.reset))) for s in law.states]
