@@ -156,9 +156,8 @@ class _Analysis:
     fn: Callable  # values (in the order of args) -> every number below
     blocks: tuple[_Block, ...]
     loop: _Loop | None
-    coefficients: int | None  # the hoisted coefficients, in order
     constants: tuple[tuple[str, frozenset[str]], ...]  # subject and symbols: params, then
-    # the coefficients
+    # the hoisted coefficients (their values: DiscreteSystem.coefficient_values)
     params: tuple[str, ...]
 
 
@@ -196,10 +195,26 @@ def _constant(m: sp.Matrix, params: set[sp.Symbol]) -> bool:
     return m.free_symbols <= params and not m.has(*_SWITCHING)
 
 
-@lru_cache(maxsize=256)
-def _jacobian(exprs: tuple[sp.Expr, ...], syms: tuple[sp.Symbol, ...]) -> sp.ImmutableMatrix:
-    """d exprs / d syms (a block shared by the laws, the prefilter: taken once)."""
-    return sp.ImmutableMatrix(sp.Matrix(list(exprs)).jacobian(list(syms)))
+@lru_cache(maxsize=4096)
+def _derivative(expr: sp.Expr, x: sp.Symbol) -> sp.Expr:
+    """d expr / d x, as ``sympy.diff`` gives it (the prefilter's updates are in every law's
+    block and loop: taken once). A term that is x times factors free of x (all of an
+    expanded linear update) is differentiated by leaving x out, without SymPy's product
+    rule over every factor."""
+    terms = []
+    for t in sp.Add.make_args(expr):
+        if t == x:
+            terms.append(sp.S.One)
+        elif t.is_Mul and x in t.args and not any(a.has(x) for a in t.args if a != x):
+            terms.append(sp.Mul(*[a for a in t.args if a != x]))
+        elif t.has(x):
+            terms.append(sp.diff(t, x))
+    return sp.Add(*terms)
+
+
+def _jacobian(exprs: Sequence[sp.Expr], syms: Sequence[sp.Symbol]) -> sp.ImmutableMatrix:
+    """d exprs / d syms."""
+    return sp.ImmutableMatrix([[_derivative(e, x) for x in syms] for e in exprs])
 
 
 def _closed_form_poles(jc: sp.Matrix) -> tuple[sp.Expr, ...] | None:
@@ -251,21 +266,14 @@ def _analysis(system: DiscreteSystem) -> _Analysis:
                              None if zpoles is None else fn(list(zpoles)),
                              frozenset(s.name for s in jd.free_symbols | jc.free_symbols)))
 
-    coefficients = []
-    env: dict[sp.Symbol, sp.Expr] = {}
-    for sym, expr in system.coefficients:
-        env[sym] = expr.xreplace(env)
-        coefficients.append((sym.name, env[sym]))
     constants = [(f"parameter {p.name}", frozenset({p.name})) for p in law.params]
-    for c, e in coefficients:
-        text = sp.sstr(e)
-        constants.append((f"coefficient {c}" + (f" = {text}" if len(text) <= 40 else ""),
-                          frozenset(x.name for x in e.free_symbols)))
+    reads: dict[sp.Symbol, frozenset[str]] = {}  # the parameters a coefficient is made of
+    for sym, expr in system.coefficients:
+        reads[sym] = frozenset().union(*(reads.get(x, {x.name}) for x in expr.free_symbols))
+        constants.append((f"coefficient {sym.name}", reads[sym]))
     loop = _closed_loop(law, nxt, expand, params, fn)
-    coefficient_index = fn([e for _, e in coefficients]) if coefficients else None
-    return_value = _Analysis(args, _numeric(args, exprs),
-                             tuple(blocks), loop, coefficient_index, tuple(constants),
-                             tuple(p.name for p in law.params))
+    return_value = _Analysis(args, _numeric(args, exprs), tuple(blocks), loop,
+                             tuple(constants), tuple(p.name for p in law.params))
     if len(_ANALYSES) >= 128:  # as many as derive_control keeps systems, and some
         _ANALYSES.clear()
     _ANALYSES[id(system)] = (system, return_value)
@@ -277,7 +285,7 @@ def _lambdified(expr) -> tuple[tuple[str, ...], Callable]:
     """One expression (or matrix) as a numpy function of its symbols, by name (printed once:
     the prefilter's poles and matrices are the same in every law)."""
     names = tuple(sorted(s.name for s in expr.free_symbols))
-    return names, numpy_function([_real(n) for n in names], expr)
+    return names, numpy_function([_real(n) for n in names], expr, ordered=False)
 
 
 def _numeric(args: tuple[str, ...], exprs: list) -> Callable:
@@ -339,11 +347,9 @@ def _closed_loop(law: ContinuousLaw, nxt, expand, params: set[sp.Symbol], fn) ->
         reach |= more
     included = [s for s in continuous if _real(s.signal.name) in reach]
     xs = [_real(s.signal.name) for s in included]
-    nd = sp.Matrix([updates[x] for x in xs])
-    cd = sp.Matrix([loop_expr(s.derivative) for s in included])
-    um = sp.Matrix([u])
-    mats = [nd.jacobian(xs), nd.jacobian([theta, omega]), cd.jacobian(xs),
-            cd.jacobian([theta, omega]), um.jacobian(xs), um.jacobian([theta, omega])]
+    nd = [updates[x] for x in xs]
+    cd = [loop_expr(s.derivative) for s in included]
+    mats = [_jacobian(rows, v) for rows in (nd, cd, [u]) for v in (xs, [theta, omega])]
     if not all(_constant(m, params) for m in mats):
         return None
     syms = frozenset(s.name for m in mats for s in m.free_symbols) | frozenset(_PLANT)
@@ -496,15 +502,37 @@ def _evaluate(system: DiscreteSystem, values: Mapping[str, float], backend=None,
                                            f"rate: |s|*Ts = {_num(abs(fastest) * ts)} >= pi",
                                            an.loop.symbols))
         numbers = [values[p] for p in an.params]
-        if an.coefficients is not None:
-            numbers += [float(c) for c in np.atleast_1d(num[an.coefficients])]
+        # the coefficients as the drop computes them, in numpy's arithmetic (an overflow or a
+        # division by zero is a value that is not finite, not an exception)
+        try:
+            coefficients = system.coefficient_values({k: np.float64(v)
+                                                      for k, v in values.items()})
+        except (ArithmeticError, ValueError) as exc:  # a math function out of its domain
+            out.append(Problem(name, "coefficient", "coefficients",
+                               f"cannot be computed ({exc})",
+                               frozenset().union(*(syms for _, syms in an.constants))))
+            coefficients = {s.name: 0.0 for s, _ in system.coefficients}
+        numbers += [coefficients[s.name] for s, _ in system.coefficients]
     for (subject, syms), v in zip(an.constants, numbers):
         problem = backend.constant_problem(v) if backend is not None else \
             (None if math.isfinite(v) else "is not finite")
         if problem is not None:
-            out.append(Problem(name, "coefficient", subject, f"= {_num(v)} {problem}", syms,
-                               value=v))
+            out.append(Problem(name, "coefficient", _constant_subject(system, subject),
+                               f"= {_num(v)} {problem}", syms, value=v))
     return out
+
+
+def _constant_subject(system: DiscreteSystem, subject: str) -> str:
+    """'coefficient c7 = <its expression in the parameters>' when that is short."""
+    if not subject.startswith("coefficient "):
+        return subject
+    env: dict[sp.Symbol, sp.Expr] = {}
+    for sym, expr in system.coefficients:
+        env[sym] = expr.xreplace(env)
+        if subject == f"coefficient {sym.name}":
+            text = sp.sstr(env[sym])
+            return subject + (f" = {text}" if len(text) <= 40 else "")
+    return subject
 
 
 # -- fixes ------------------------------------------------------------------------------------

@@ -75,6 +75,13 @@ class PlantDerivation:
         }
 
 
+def _eq(lhs: sp.Expr, rhs: sp.Expr) -> sp.Equality:
+    """The equation as written: Eq without SymPy's attempt to decide it (is_eq through the
+    assumptions, a tenth of a second for these six, that cannot decide an equation between
+    symbols)."""
+    return sp.Eq(lhs, rhs, evaluate=False)
+
+
 @lru_cache(maxsize=1)
 def derive_plant() -> PlantDerivation:
     """Build (13)-(19) and collect them into A theta'' + B theta' = T_m - T_d (derived once:
@@ -83,7 +90,7 @@ def derive_plant() -> PlantDerivation:
     v = r * theta.diff(t)  # (17)
     F_G = m * v.diff(t) + c_v * v + f + F_pn  # (15), "g" read as the mass m, second c_s as c_v
     T_s = J_s * theta.diff(t, 2) + c_s * theta.diff(t) + r * F_G  # (14)
-    motor = sp.Eq(T_m, J_m * theta.diff(t, 2) + c_m * theta.diff(t) + T_s)  # (13)
+    motor = _eq(T_m, J_m * theta.diff(t, 2) + c_m * theta.diff(t) + T_s)  # (13)
 
     # Reduce: collect the acceleration and velocity coefficients; the rest is the disturbance.
     dd, d1 = sp.symbols("thetadd thetad")
@@ -102,10 +109,10 @@ def derive_plant() -> PlantDerivation:
 
     equations = (
         ("(13) motor", motor),
-        ("(14) screw", sp.Eq(sp.Symbol("T_s"), T_s)),
-        ("(15) slide", sp.Eq(sp.Symbol("F_G"), F_G)),
-        ("(16) friction", sp.Eq(f, friction)),
-        ("(17) feed", sp.Eq(sp.Symbol("v"), v)),
-        ("(11) torque", sp.Eq(T_m, torque_constant * I_m)),
+        ("(14) screw", _eq(sp.Symbol("T_s"), T_s)),
+        ("(15) slide", _eq(sp.Symbol("F_G"), F_G)),
+        ("(16) friction", _eq(f, friction)),
+        ("(17) feed", _eq(sp.Symbol("v"), v)),
+        ("(11) torque", _eq(T_m, torque_constant * I_m)),
     )
     return PlantDerivation(equations, A, B, T_d, friction, screw_inertia, torque_constant)

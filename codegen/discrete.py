@@ -156,15 +156,18 @@ def _compile(assignments, known: Mapping[str, float]) -> Callable[..., dict[str,
     return scope["run"]
 
 
-def numpy_function(args: Sequence[sp.Symbol], expr) -> Callable:
+def numpy_function(args: Sequence[sp.Symbol], expr, ordered: bool = True) -> Callable:
     """``expr`` as a numpy function of ``args``: numpy's printer and numpy itself as the
     namespace (the code names numpy.sqrt etc., the functions lambdify's "numpy" calls),
-    since "from numpy import *" (lambdify's "numpy") would load all of numpy's submodules."""
+    since "from numpy import *" (lambdify's "numpy") would load all of numpy's submodules.
+    ``ordered`` false: the terms in SymPy's own order rather than sorted for reading (a
+    third of the printing time; the sums and products are then rounded in another order)."""
     import numpy as np
     from sympy.printing.numpy import NumPyPrinter
 
-    return sp.lambdify(list(args), expr, [{"numpy": np}],
-                       printer=NumPyPrinter({"fully_qualified_modules": True}), docstring_limit=0)
+    settings = {"fully_qualified_modules": True, **({} if ordered else {"order": "none"})}
+    return sp.lambdify(list(args), expr, [{"numpy": np}], printer=NumPyPrinter(settings),
+                       docstring_limit=0)
 
 
 def selected_symbols(expr: sp.Basic) -> set[str] | None:

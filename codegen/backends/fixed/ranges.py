@@ -182,10 +182,12 @@ def _split_linear(g: sp.Expr, x: sp.Symbol, params: set[sp.Symbol]) -> tuple[sp.
     return None if h.has(x) else (a, h)
 
 
-def _integrator_range(st: StateLaw, law: ContinuousLaw, env: Mapping[str, Interval],
-                      start: Interval, ts: float) -> tuple[Interval, str] | None:
-    """The integration-band range of a pure integrator x+ = x + Ts f (module docstring), or
-    None when its freeze condition has no usable band or something it reads has no range."""
+@lru_cache(maxsize=256)
+def _band_parts(st: StateLaw, law: ContinuousLaw
+                ) -> tuple[list[tuple[sp.Expr, ...]], sp.Symbol | None, sp.Expr | None] | None:
+    """The symbolic part of :func:`_integrator_range` (the same at every point of the
+    [tuning] box: taken once): the bands (g, c, a, h) of its freeze condition, and the one
+    signal v with f = a_f v (else None), or None when it is no integrator with a band."""
     x = sp.Symbol(st.signal.name, real=True)
     f = st.derivative
     if st.discrete is not None or st.clamp is not None or f.has(x):
@@ -199,13 +201,26 @@ def _integrator_range(st: StateLaw, law: ContinuousLaw, env: Mapping[str, Interv
             bands.append((g, c, *split))
     if not bands:
         return None
-    base = _law_intervals(law, env)
     # f = a_f v, one signal v: a step raises x only where a_f v > 0
     signals = f.free_symbols - params
     v = next(iter(signals)) if len(signals) == 1 else None
     a_f = sp.diff(f, v) if v is not None else None
-    if v is None or not a_f.free_symbols <= params or sp.expand(f - a_f * v) != 0 \
-            or v.name not in base:
+    if v is None or not a_f.free_symbols <= params or sp.expand(f - a_f * v) != 0:
+        v = None
+    return bands, v, a_f
+
+
+def _integrator_range(st: StateLaw, law: ContinuousLaw, env: Mapping[str, Interval],
+                      start: Interval, ts: float) -> tuple[Interval, str] | None:
+    """The integration-band range of a pure integrator x+ = x + Ts f (module docstring), or
+    None when its freeze condition has no usable band or something it reads has no range."""
+    parts = _band_parts(st, law)
+    if parts is None:
+        return None
+    bands, v, a_f = parts
+    f = st.derivative
+    base = _law_intervals(law, env)
+    if v is not None and v.name not in base:
         v = None
 
     def reach(sign: float) -> float | None:
@@ -258,19 +273,35 @@ def _linear_block(system: DiscreteSystem, members: list[str], env: Mapping[str, 
     """The bounded-input bound of a stable linear block, or None (not one, or an input of
     it has no range yet)."""
     step = dict((s.name, e) for s, e in system.step)
-    syms = [sp.Symbol(m, real=True) for m in members]
-    upd = [strip_freeze(step[f"{m}_next"], m) for m in members]
+    parts = _block_parts(tuple(strip_freeze(step[f"{m}_next"], m) for m in members),
+                         tuple(members))
+    if parts is None:
+        return None
+    jac, rest = parts
     try:
-        J = np.array([[float(sp.diff(u, x).xreplace(subs)) for x in syms] for u in upd])
-        linear = all(not sp.diff(u, x, 2).has(*syms) for u in upd for x in syms)
+        J = np.array([[float(d.xreplace(subs)) for d in row] for row in jac])
     except TypeError:
         return None
-    if not linear or np.max(np.abs(np.linalg.eigvals(J))) >= 1.0 - 1e-9:
+    if np.max(np.abs(np.linalg.eigvals(J))) >= 1.0 - 1e-9:
         return None
-    g = [_try_interval(sp.expand(u - sum(sp.diff(u, x) * x for x in syms)), env) for u in upd]
+    g = [_try_interval(r, env) for r in rest]
     if any(i is None for i in g):
         return None
     return {m: iv.hull(start[m]) for m, iv in zip(members, _bibo(J, g, [start[m] for m in members]))}
+
+
+@lru_cache(maxsize=256)
+def _block_parts(upd: tuple[sp.Expr, ...], members: tuple[str, ...]
+                 ) -> tuple[tuple[tuple[sp.Expr, ...], ...], tuple[sp.Expr, ...]] | None:
+    """The updates x+ = J x + g of a block as (J, g) in SymPy, or None when one is not linear
+    in the block's states (symbolic, the same at every point of the [tuning] box: taken
+    once)."""
+    syms = [sp.Symbol(m, real=True) for m in members]
+    jac = tuple(tuple(sp.diff(u, x) for x in syms) for u in upd)
+    if any(d.diff(x).has(*syms) for row in jac for d, x in zip(row, syms)):
+        return None
+    return jac, tuple(sp.expand(u - sum(d * x for d, x in zip(row, syms)))
+                      for u, row in zip(upd, jac))
 
 
 def state_ranges(system: DiscreteSystem, values: Mapping[str, float],
