@@ -34,8 +34,10 @@ def check_identifier(name: str, what: str) -> str:
     return name
 
 
+@lru_cache(maxsize=256)
 def _unit_expr(unit: str) -> sp.Expr:
-    """'N*m*s/rad' -> SymPy expression in N, m, s, kg, A; rad is dimensionless."""
+    """'N*m*s/rad' -> SymPy expression in N, m, s, kg, A; rad is dimensionless (parsed once
+    per unit: the laws share most of them)."""
     if not unit:
         return sp.S.One
     text = unit.replace("^", "**").replace("rad", "1")

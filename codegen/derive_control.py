@@ -25,7 +25,7 @@ def continuous_law(name: str, trim: bool = False) -> ContinuousLaw:
 @lru_cache(maxsize=64)
 def _law(c, trim: bool) -> ContinuousLaw:
     """The law of controller object ``c`` (immutable: assembled once per process)."""
-    return common.assemble(c.name, c.doc, c.law(), trim)
+    return controllers.assembled(c, trim)
 
 
 @lru_cache(maxsize=64)

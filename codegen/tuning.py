@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -61,7 +62,7 @@ class Tunable:
     hi: float
     nominal: float
 
-    @property
+    @cached_property
     def symbol(self) -> sp.Symbol:
         return sp.Symbol(self.field, real=True)
 
@@ -129,7 +130,7 @@ def _span(expr: sp.Expr, tunables: Sequence[Tunable]) -> Interval:
     if not tun:
         v = float(expr)
         return Interval(v, v)
-    key = (sp.srepr(expr), tuple(tun))
+    key = (expr, tuple(tun))  # equal expressions: equal Floats, of the same precision
     if key not in _SPANS:
         n = _GRID.get(len(tun), 2)
         axes = [np.linspace(t.lo, t.hi, n) for t in tun]

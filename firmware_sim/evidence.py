@@ -10,6 +10,7 @@ parameter hash, scenario and controller: the golden and guard cases of the float
 fixed drops share it."""
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import replace
 
 from codegen import controllers
@@ -79,9 +80,8 @@ class ClosedLoopEvidence:
         if hit is None or hit[0] is not program:
             ins = [(i["name"], i["frac"]) for i in program.inputs]
             sts = [(s["name"], s["frac"]) for s in program.states]
-            hit = self._raw[key] = (program, [
-                ({k: to_raw(inputs[k], f) for k, f in ins}, {k: to_raw(state[k], f) for k, f in sts})
-                for inputs, state in self.loop_samples(params, "paper-step", name)])
+            hit = self._raw[key] = (program, _RawSamples(
+                self.loop_samples(params, "paper-step", name), ins, sts))
         return hit[1]
 
     def fixed_model(self, program):
@@ -89,6 +89,32 @@ class ClosedLoopEvidence:
 
     def force_per_rad(self, params: Params) -> float:
         return axis_constants(params).force_per_rad_n
+
+
+class _RawSamples(Sequence):
+    """The samples of a run as raw values of a program's formats, each converted when first
+    read (the golden cases read every fifth, the guard cases one from the middle)."""
+
+    def __init__(self, samples, ins, sts, indices: range | None = None):
+        self._samples, self._ins, self._sts = samples, ins, sts
+        self._indices = range(len(samples)) if indices is None else indices
+        self._memo: dict[int, tuple[dict, dict]] = {}
+
+    def __len__(self) -> int:
+        return len(self._indices)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            view = _RawSamples(self._samples, self._ins, self._sts, self._indices[i])
+            view._memo = self._memo  # the same run: share what was converted
+            return view
+        k = self._indices[i]
+        hit = self._memo.get(k)
+        if hit is None:
+            inputs, state = self._samples[k]
+            hit = self._memo[k] = ({n: to_raw(inputs[n], f) for n, f in self._ins},
+                                   {n: to_raw(state[n], f) for n, f in self._sts})
+        return hit
 
 
 EVIDENCE = ClosedLoopEvidence()

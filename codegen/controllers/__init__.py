@@ -26,6 +26,7 @@ from codegen.schema import Spec
 _NOT_LAWS = {"api", "common"}
 _REGISTRY: dict[str, Controller] = {}
 _BUILTIN: set[str] = set()
+_ASSEMBLED: dict[tuple[str, bool], tuple[Controller, ContinuousLaw]] = {}
 
 
 class ControllerError(Exception):
@@ -81,8 +82,19 @@ def _symbols_of(law: ContinuousLaw):
             yield f"state '{s.signal.name}' (update)", s.discrete
 
 
+def assembled(c: Controller, trim: bool) -> ContinuousLaw:
+    """The law of ``c`` with the shared part, the load-cell trim off or on: the one
+    :func:`check_law` built and checked when ``c`` was registered (laws are pure), else
+    built now."""
+    hit = _ASSEMBLED.get((c.name, bool(trim)))
+    if hit is not None and hit[0] is c:
+        return hit[1]
+    return common.assemble(c.name, c.doc, c.law(), bool(trim))
+
+
 def check_law(c: Controller, where: str) -> None:
-    """The law of ``c`` is complete and well formed, with the load-cell trim off and on."""
+    """The law of ``c`` is complete and well formed, with the load-cell trim off and on
+    (kept for :func:`assembled`)."""
     try:
         parts = c.law()
     except Exception as exc:  # noqa: BLE001 -- the user's code: report, don't crash
@@ -117,6 +129,7 @@ def check_law(c: Controller, where: str) -> None:
         law = common.assemble(c.name, c.doc, parts, trim)
         _check_symbols(law, where, c.name)
         _check_loops(law, where, c.name)
+        _ASSEMBLED[(c.name, trim)] = (c, law)
 
 
 def _check_symbols(law: ContinuousLaw, where: str, name: str) -> None:
