@@ -434,37 +434,6 @@ def test_fast_range_test_on_bit_patterns(lo, hi, width):
         assert fast or not inside or u == sign, (hex(u), x)
 
 
-def test_float32_literal_digits_are_numpys():
-    """The float32 literal's digits (pure Python, for speed) are numpy's unique Dragon4 digits
-    to the character: positional from 1e-4 (as a float32) to 1e7 and for zero, scientific
-    otherwise; random bit patterns, powers of two (whose rounding interval is lopsided),
-    integers near 2^24, the limits and the positional bounds."""
-    import struct
-
-    f32 = get_backend("float32")
-
-    def numpy_digits(v: float) -> str:
-        f = np.float32(v)
-        if abs(f) >= 1e-4 and abs(f) < 1e7 or f == 0:
-            return np.format_float_positional(f, unique=True, trim="0")
-        return np.format_float_scientific(f, unique=True, trim="0")
-
-    rng = np.random.default_rng(11)
-    values = [struct.unpack("<f", struct.pack("<I", int(u)))[0]
-              for u in rng.integers(0, 2**32, 60_000, dtype=np.uint64)]
-    values += [s * 2.0**e * m for e in range(-149, 128) for m in (1.0, 1.5, 1.75) for s in (1, -1)]
-    values += [float(2**24 + k) for k in range(-20, 40)] + [0.0, -0.0, 1e7, 9999999.0, 1e-4,
-                                                            3.4028234663852886e38, 2.0**-149]
-    values += [float(np.nextafter(np.float32(1e-4), np.float32(d))) for d in (0, 1)]
-    checked = 0
-    for v in values:
-        if not math.isfinite(v) or not math.isfinite(float(np.float32(v))):
-            continue
-        assert f32._digits(v) == numpy_digits(v), repr(v)
-        checked += 1
-    assert checked > 60_000
-
-
 def test_drop_readme_carries_the_measured_cost(drops, params):
     """Issue 5: the firmware engineer finds the cost in the drop's README: every row of
     generated/COST.md for the drop's numeric type, with the cycles and the CPU load at the

@@ -53,7 +53,7 @@ FP_CONTRACT_OFF = (
 )
 
 
-_DIGITS: dict[tuple[str, str], str] = {}  # (type, value.hex()) -> shortest digits
+_LITERALS: dict[tuple[str, float], str] = {}  # (type, value; +-inf for +-0.0) -> literal
 
 class FloatBackend(Backend):
     """What the float types share; a subclass gives the type and its literal digits."""
@@ -85,15 +85,17 @@ class FloatBackend(Backend):
         v = float(value)
         if not math.isfinite(v):
             raise ValueError(f"value {v!r} cannot be written as a C literal: expected a finite number")
-        key = v.hex()  # (-0.0 and 0.0 apart) the vectors repeat values: format each once
-        text = _DIGITS.get((self.name, key))
+        # the vectors repeat values: each is formatted once (-0.0 and 0.0 apart)
+        key = (self.name, v if v != 0.0 else math.copysign(1.0, v) * math.inf)
+        text = _LITERALS.get(key)
         if text is None:
-            text = _DIGITS[(self.name, key)] = self._digits(v)
-        if text.endswith("."):
-            text += "0"
-        if not any(c in text for c in ".eEn"):
-            text += ".0"
-        return text + self.c_suffix
+            text = self._digits(v)
+            if text.endswith("."):
+                text += "0"
+            if not any(c in text for c in ".eEn"):
+                text += ".0"
+            text = _LITERALS[key] = text + self.c_suffix
+        return text
 
     def printer(self, symbols: Mapping[str, str], prefix: str):
         from codegen.c_printer import ControllerPrinter
@@ -217,24 +219,14 @@ class Float32Backend(FloatBackend):
                 "extra_special": []}
 
     def _digits(self, v: float) -> str:
-        """numpy's ``format_float_positional`` (from 1e-4 to 1e7, and zero) or
-        ``format_float_scientific`` of ``float32(v)``, unique and trimmed to one zero, to the
-        character (tests/test_generated_c.py holds them against numpy): in pure Python, a
-        few times faster than numpy's Dragon4 on the thousands of values of the vectors."""
-        f = self.to_type(v)
-        if not math.isfinite(f):
+        import numpy as np
+
+        f = np.float32(v)
+        if not np.isfinite(f):
             raise ValueError(f"value {v!r} overflows float32")
-        sign = "-" if math.copysign(1.0, f) < 0 else ""
-        a = abs(f)
-        if a == 0.0:
-            return sign + "0.0"
-        digits, exp = _shortest32(a)
-        if _F32_POSITIONAL[0] <= a < _F32_POSITIONAL[1]:
-            if exp >= 0:
-                whole = digits[:exp + 1].ljust(exp + 1, "0")
-                return f"{sign}{whole}.{digits[exp + 1:] or '0'}"
-            return f"{sign}0.{'0' * (-exp - 1)}{digits}"
-        return f"{sign}{digits[0]}.{digits[1:] or '0'}e{'-' if exp < 0 else '+'}{abs(exp):02d}"
+        if abs(f) >= 1e-4 and abs(f) < 1e7 or f == 0:
+            return np.format_float_positional(f, unique=True, trim="0")
+        return np.format_float_scientific(f, unique=True, trim="0")
 
     def to_type(self, value: float) -> float:
         v = float(value)
@@ -282,38 +274,6 @@ class Float64Backend(FloatBackend):
 
 
 _F32 = struct.Struct("<f")
-_U32 = struct.Struct("<I")
-# float32 literals from 1e-4 (as a float32: the comparison numpy makes) to 1e7 positional
-_F32_POSITIONAL = (_F32.unpack(_F32.pack(1e-4))[0], 1e7)
-
-
-def _shortest32(a: float) -> tuple[str, int]:
-    """(digits, exponent), a ~ d.ddd x 10^exponent: the fewest decimal digits that read back
-    as the float32 ``a`` (finite, positive), of those the nearest to it (what numpy's
-    Dragon4 gives in unique mode). Each length is tried correctly rounded; at a power of two,
-    whose rounding interval below is half the one above, also the next decimal up."""
-    for p in range(1, 10):
-        text = f"{a:.{p - 1}e}"
-        mant, _, e = text.partition("e")
-        digits, exp = mant.replace(".", ""), int(e)
-        if _read32(text) == a:
-            return digits, exp
-        if _U32.unpack(_F32.pack(a))[0] & 0x7FFFFF == 0 and float(text) < a:
-            up = str(int(digits) + 1)
-            if len(up) > p:  # 9.9 -> 10.0
-                up, exp = up[:-1], exp + 1
-            if _read32(f"{up[0]}.{up[1:]}e{exp}") == a:
-                return up, exp
-    raise AssertionError(f"no float32 literal of {a!r}")  # 9 digits always read back
-
-
-def _read32(text: str) -> float:
-    """``text`` read as a float32 (through a double, as numpy's float32 of the text),
-    infinity beyond FLT_MAX."""
-    try:
-        return _F32.unpack(_F32.pack(float(text)))[0]
-    except OverflowError:
-        return math.inf
 
 
 def _hex(value: int, width: int) -> str:
