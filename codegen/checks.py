@@ -696,6 +696,20 @@ def check(params: Params, names: Sequence[str] | None = None, backend=None,
     with its fix unless ``fixes`` is false; the same problem of several controllers (a
     prefilter they share) once. An empty list: nothing found."""
     names = registry.names() if names is None else tuple(names)
+    # the command checks before it writes, the drop pipeline again: the same answer
+    key = (params.sha256(), tuple(registry.get(n) for n in names), backend, fixes)
+    hit = _CHECKED.get(key)
+    if hit is None:
+        if len(_CHECKED) >= 64:
+            _CHECKED.clear()
+        hit = _CHECKED[key] = tuple(_check(params, names, backend, fixes))
+    return list(hit)
+
+
+_CHECKED: dict[tuple, tuple[Problem, ...]] = {}
+
+
+def _check(params: Params, names: tuple[str, ...], backend, fixes: bool) -> list[Problem]:
     merged: dict[tuple[str, str, str], Problem] = {}
     for name in names:
         for p in _evaluate(system_for(params, name), values_for(params, name), backend):

@@ -34,7 +34,7 @@ from codegen import build_flags, cost_table
 from codegen.errors import GenerateError
 from codegen.backends import Backend, BackendError, get_backend
 from codegen.backends.inputs import input_ranges
-from codegen.derive_plant import derive_plant
+from codegen.derive_control import plant_values
 from codegen.evidence import Evidence
 from codegen.params import ConfigError, Params, check_tuning
 from codegen.params_toml import params_toml
@@ -209,7 +209,7 @@ def _finish_context(params: Params, backend: Backend, controllers: Sequence[str]
                     ctrl_ctx: list[dict[str, Any]], vectors: dict[str, Any]) -> dict[str, Any]:
     numeric = backend.name
     ts = params["controller.sample_time_s"]
-    plant = derive_plant().numeric(params)
+    plant = plant_values(params)  # the nominal model every stage used (kept per hash)
     drop = {
         "generator": GENERATOR,
         "numeric": numeric,

@@ -134,7 +134,8 @@ def _span(expr: sp.Expr, tunables: Sequence[Tunable]) -> Interval:
     if key not in _SPANS:
         n = _GRID.get(len(tun), 2)
         axes = [np.linspace(t.lo, t.hi, n) for t in tun]
-        axes = [np.unique(np.append(a, t.nominal)) for a, t in zip(axes, tun)]
+        # sorted and unique, as np.unique (which imports numpy.ma, 15 ms) gives them
+        axes = [np.array(sorted({*a.tolist(), t.nominal})) for a, t in zip(axes, tun)]
         grid = np.meshgrid(*axes, indexing="ij")
         f = numpy_function([t.symbol for t in tun], expr)
         with np.errstate(all="ignore"):
