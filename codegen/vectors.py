@@ -395,7 +395,8 @@ def fixed_random_case(rng: np.random.Generator, prog) -> tuple[dict[str, int], d
             return int(rng.integers(lo, hi, endpoint=True))
         if u < 0.9:  # outside the range, still representable
             span = hi - lo
-            return int(np.clip(rng.integers(lo - span, hi + span, endpoint=True), -(2**31), 2**31 - 1))
+            return min(max(int(rng.integers(lo - span, hi + span, endpoint=True)), -(2**31)),
+                       2**31 - 1)  # np.clip's value, without its cost on a scalar
         return int(rng.choice(EXTREME_RAW))
 
     inputs = {i["name"]: pick(i["lo_raw"], i["hi_raw"]) for i in prog.inputs}
