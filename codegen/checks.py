@@ -217,6 +217,18 @@ def _jacobian(exprs: Sequence[sp.Expr], syms: Sequence[sp.Symbol]) -> sp.Immutab
     return sp.ImmutableMatrix([[_derivative(e, x) for x in syms] for e in exprs])
 
 
+def _mapped_poles(poles: tuple[sp.Expr, ...], tustin: bool) -> tuple[sp.Expr, ...]:
+    """The discrete poles of a block from its continuous ones, by its method's map: Tustin's
+    z = (1 + s Ts/2) / (1 - s Ts/2), forward Euler's z = 1 + s Ts. Exact for forward Euler
+    (x+ = x + Ts f: its matrix is I + Ts J), and for Tustin when the block's derivatives, as
+    the trapezoid was solved with them, read its states only directly (their Jacobian before
+    the intermediates are substituted is the one after): the caller tests that, else takes
+    the roots of the state-transition matrix (a tenth of a second of SymPy for the
+    prefilter's)."""
+    ts = common.Ts
+    return tuple((1 + p * ts / 2) / (1 - p * ts / 2) if tustin else 1 + p * ts for p in poles)
+
+
 def _closed_form_poles(jc: sp.Matrix) -> tuple[sp.Expr, ...] | None:
     return _roots(sp.ImmutableMatrix(jc))
 
@@ -259,9 +271,12 @@ def _analysis(system: DiscreteSystem) -> _Analysis:
         jd = _jacobian(tuple(expand(nxt[s.signal.name]) for s in blk.members), tuple(syms))
         if not _constant(jd, params):
             continue
-        poles, zpoles = _closed_form_poles(jc), _closed_form_poles(jd)
-        blocks.append(_Block(blk.name, tuple(s.name for s in syms),
-                             system.method == "tustin" and blk.linear_block, fn(jc), fn(jd),
+        tustin = system.method == "tustin" and blk.linear_block
+        poles = _closed_form_poles(jc)
+        zpoles = _mapped_poles(poles, tustin) if poles is not None and (
+            not tustin or _jacobian(tuple(s.derivative for s in blk.members), tuple(syms)) == jc
+        ) else _closed_form_poles(jd)
+        blocks.append(_Block(blk.name, tuple(s.name for s in syms), tustin, fn(jc), fn(jd),
                              poles, None if poles is None else fn(list(poles)),
                              None if zpoles is None else fn(list(zpoles)),
                              frozenset(s.name for s in jd.free_symbols | jc.free_symbols)))
