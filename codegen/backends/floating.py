@@ -53,7 +53,7 @@ FP_CONTRACT_OFF = (
 )
 
 
-_DIGITS: dict[tuple[str, str], str] = {}  # (type, value.hex()) -> shortest digits
+_LITERALS: dict[tuple[str, float], str] = {}  # (type, value; +-inf for +-0.0) -> literal
 
 class FloatBackend(Backend):
     """What the float types share; a subclass gives the type and its literal digits."""
@@ -85,15 +85,17 @@ class FloatBackend(Backend):
         v = float(value)
         if not math.isfinite(v):
             raise ValueError(f"value {v!r} cannot be written as a C literal: expected a finite number")
-        key = v.hex()  # (-0.0 and 0.0 apart) the vectors repeat values: format each once
-        text = _DIGITS.get((self.name, key))
+        # the vectors repeat values: each is formatted once (-0.0 and 0.0 apart)
+        key = (self.name, v if v != 0.0 else math.copysign(1.0, v) * math.inf)
+        text = _LITERALS.get(key)
         if text is None:
-            text = _DIGITS[(self.name, key)] = self._digits(v)
-        if text.endswith("."):
-            text += "0"
-        if not any(c in text for c in ".eEn"):
-            text += ".0"
-        return text + self.c_suffix
+            text = self._digits(v)
+            if text.endswith("."):
+                text += "0"
+            if not any(c in text for c in ".eEn"):
+                text += ".0"
+            text = _LITERALS[key] = text + self.c_suffix
+        return text
 
     def printer(self, symbols: Mapping[str, str], prefix: str):
         from codegen.c_printer import ControllerPrinter
