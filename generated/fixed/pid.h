@@ -163,7 +163,8 @@ void pid_init(pid_state_t *st, const pid_params_t *p);
 /** Bumpless start from the present measurements (inputs clamped to their ranges). */
 void pid_reset(pid_state_t *st, const pid_input_t *in);
 
-/** One sample: outputs from the present state and inputs, then the next state.
+/** One sample: outputs from the present state and inputs, then the next state. out is an
+ *  object of its own: it must not overlap the state or the inputs.
  *  Scaling and overflow: every operation saturates; for inputs inside their declared ranges
  *  no intermediate reaches its saturation bound (ranges from the generator's analysis, with
  *  25.0 % margin). */
