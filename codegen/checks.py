@@ -64,6 +64,7 @@ import numpy as np
 import sympy as sp
 
 from codegen import controllers as registry
+from codegen import derived_laws
 from codegen.controllers import ControllerError, common
 from codegen.derive_control import common_values, param_values, plant_values, system_for
 from codegen.discrete import (METHODS, ContinuousLaw, DiscreteSystem, next_states, numpy_function,
@@ -159,6 +160,7 @@ class _Analysis:
     constants: tuple[tuple[str, frozenset[str]], ...]  # subject and symbols: params, then
     # the hoisted coefficients (their values: DiscreteSystem.coefficient_values)
     params: tuple[str, ...]
+    exprs: tuple = ()  # what fn evaluates: matrices, lists of expressions, expressions
 
 
 _PLANT = ("Ts", "inertia", "damping", "force_per_rad")  # the nominal loop's numbers
@@ -249,6 +251,23 @@ def _analysis(system: DiscreteSystem) -> _Analysis:
     hit = _ANALYSES.get(id(system))
     if hit is not None and hit[0] is system:
         return hit[1]
+    stored = derived_laws.analysis(system)
+    return_value = None
+    if stored is not None:
+        try:
+            return_value = _from_entry(stored)
+        except Exception:  # noqa: BLE001 -- a name the loader does not know: analyse
+            return_value = None
+    if return_value is None:
+        return_value = _analysed(system)
+    if len(_ANALYSES) >= 128:  # as many as derive_control keeps systems, and some
+        _ANALYSES.clear()
+    _ANALYSES[id(system)] = (system, return_value)
+    return return_value
+
+
+def _analysed(system: DiscreteSystem) -> _Analysis:
+    """The symbolic part of the checks of ``system`` (depends on its law and method only)."""
     law = system.continuous
     params = {_real(p.name) for p in law.params} | {_real(n) for n in _PLANT}
     args = tuple(sorted(s.name for s in params))
@@ -287,12 +306,61 @@ def _analysis(system: DiscreteSystem) -> _Analysis:
         reads[sym] = frozenset().union(*(reads.get(x, {x.name}) for x in expr.free_symbols))
         constants.append((f"coefficient {sym.name}", reads[sym]))
     loop = _closed_loop(law, nxt, expand, params, fn)
-    return_value = _Analysis(args, _numeric(args, exprs), tuple(blocks), loop,
-                             tuple(constants), tuple(p.name for p in law.params))
-    if len(_ANALYSES) >= 128:  # as many as derive_control keeps systems, and some
-        _ANALYSES.clear()
-    _ANALYSES[id(system)] = (system, return_value)
-    return return_value
+    return _Analysis(args, _numeric(args, exprs), tuple(blocks), loop, tuple(constants),
+                     tuple(p.name for p in law.params), tuple(exprs))
+
+
+# -- the analysis as committed data (codegen.derived_laws: the built-in laws') ----------------
+def _expr_entry(e) -> dict:
+    if isinstance(e, sp.MatrixBase):
+        return {"matrix": [e.rows, e.cols, [derived_laws.tree(x) for x in e]]}
+    if isinstance(e, list):
+        return {"list": [derived_laws.tree(x) for x in e]}
+    return {"expr": derived_laws.tree(e)}
+
+
+def _entry_expr(d: dict):
+    if "matrix" in d:
+        rows, cols, items = d["matrix"]
+        return sp.ImmutableMatrix(rows, cols, [derived_laws.expr(x) for x in items])
+    if "list" in d:
+        return [derived_laws.expr(x) for x in d["list"]]
+    return derived_laws.expr(d["expr"])
+
+
+def analysis_entry(system: DiscreteSystem) -> dict:
+    """What ``derived_laws.json`` keeps of the analysis of ``system`` (JSON, deterministic)."""
+    an = _analysed(system)
+    return {
+        "args": list(an.args), "exprs": [_expr_entry(e) for e in an.exprs],
+        "blocks": [{"name": b.name, "states": list(b.states), "tustin": b.tustin,
+                    "continuous": b.continuous, "discrete": b.discrete,
+                    "poles": None if b.poles is None else [derived_laws.tree(p) for p in b.poles],
+                    "continuous_poles": b.continuous_poles, "discrete_poles": b.discrete_poles,
+                    "symbols": sorted(b.symbols)} for b in an.blocks],
+        "loop": None if an.loop is None else {"states": list(an.loop.states),
+                                              "parts": list(an.loop.parts),
+                                              "symbols": sorted(an.loop.symbols)},
+        "constants": [[subject, sorted(symbols)] for subject, symbols in an.constants],
+        "params": list(an.params),
+    }
+
+
+def _from_entry(d: dict) -> _Analysis:
+    args = tuple(d["args"])
+    exprs = [_entry_expr(e) for e in d["exprs"]]
+    blocks = tuple(_Block(b["name"], tuple(b["states"]), b["tustin"], b["continuous"],
+                          b["discrete"],
+                          None if b["poles"] is None else tuple(derived_laws.expr(p)
+                                                                for p in b["poles"]),
+                          b["continuous_poles"], b["discrete_poles"], frozenset(b["symbols"]))
+                   for b in d["blocks"])
+    lp = d["loop"]
+    loop = None if lp is None else _Loop(tuple(lp["states"]), tuple(lp["parts"]),
+                                         frozenset(lp["symbols"]))
+    constants = tuple((subject, frozenset(symbols)) for subject, symbols in d["constants"])
+    return _Analysis(args, _numeric(args, exprs), blocks, loop, constants, tuple(d["params"]),
+                     tuple(exprs))
 
 
 @lru_cache(maxsize=512)

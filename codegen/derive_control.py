@@ -5,13 +5,14 @@ Every controller is a module of ``codegen.controllers`` (or a file loaded with
 law with the shared part added, the discrete system for a sample time and method, and the
 numbers of the law's parameters from a parameter file.
 
-Pure: no file access.
+Pure but for one read: the committed derivation of the built-in laws
+(:mod:`codegen.derived_laws`).
 """
 from __future__ import annotations
 
 from functools import lru_cache
 
-from codegen import controllers
+from codegen import controllers, derived_laws
 from codegen.controllers import common
 from codegen.derive_plant import derive_plant
 from codegen.discrete import ContinuousLaw, DiscreteSystem, discretise
@@ -31,6 +32,10 @@ def _law(c, trim: bool) -> ContinuousLaw:
 @lru_cache(maxsize=64)
 def _derive(c, method: str, sample_time_s: float, trim: bool) -> DiscreteSystem:
     law = _law(c, trim)
+    if controllers.is_builtin(c):  # the committed derivation, if it is up to date
+        stored = derived_laws.load(c.name, method, trim, law, sample_time_s)
+        if stored is not None:
+            return stored
     try:
         return discretise(law, method, sample_time_s, common.Ts)
     except ValueError as exc:

@@ -169,6 +169,7 @@ def test_wheel_ships_every_package_and_the_template_tree(build):
                for p in (src / pkg).rglob("*.py") if "templates" not in p.parts}
     assert modules and modules <= names, sorted(modules - names)
     assert "codegen/default_params.toml" in names
+    assert "codegen/derived_laws.json" in names  # the committed derivation (package-data)
     # the whole tree under templates/, subfolders included, as codegen/templates/...
     tpl = {f"codegen/templates/{p.relative_to(src / 'templates').as_posix()}"
            for p in (src / "templates").rglob("*") if p.is_file()}
@@ -183,6 +184,22 @@ def test_venv_runs_the_wheel_not_an_editable_checkout(venv, outside):
     for name in (*PACKAGES, "templates"):
         assert site in where[name].resolve().parents, (name, where[name])
     assert (where["templates"] / "controller.c.j2").is_file()
+
+
+def test_installed_package_uses_the_committed_derivation(venv, outside):
+    """The wheel's derived_laws.json is read, and its key matches the installed sources (a
+    stale one would be ignored: correct, but the derivation's cost back)."""
+    code = ("from codegen import derived_laws\n"
+            "from codegen.derive_control import derive_controller\n"
+            "s = derive_controller('smc', 'tustin', 1e-3, True)\n"
+            "print(derived_laws.PATH, derived_laws._stored() is not None, "
+            "derived_laws.analysis(s) is not None)\n")
+    p = subprocess.run([str(venv), "-c", code], cwd=outside, capture_output=True, text=True,
+                       env=_clean_env())
+    assert p.returncode == 0, p.stderr
+    path, stored, analysis = p.stdout.split()
+    assert venv.parent.parent.resolve() in Path(path).resolve().parents, path
+    assert (stored, analysis) == ("True", "True"), p.stdout
 
 
 # -- the user's commands, installed ---------------------------------------------------------

@@ -43,6 +43,11 @@ def builtin_names() -> tuple[str, ...]:
     return tuple(n for n in names() if n in _BUILTIN)
 
 
+def is_builtin(c: Controller) -> bool:
+    """``c`` is the registered built-in controller of its name (not a --controller-file)."""
+    return c.name in _BUILTIN and _REGISTRY.get(c.name) is c
+
+
 def get(name: str) -> Controller:
     try:
         return _REGISTRY[name]
