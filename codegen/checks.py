@@ -68,6 +68,7 @@ from codegen import derived_laws
 from codegen.controllers import ControllerError, common
 from codegen.derive_control import common_values, param_values, plant_values, system_for
 from codegen.discrete import (METHODS, ContinuousLaw, DiscreteSystem, next_states, numpy_function,
+                              numpy_function_from_source, numpy_source,
                               state_blocks)
 from codegen.params import ConfigError, Params, schema
 
@@ -343,6 +344,9 @@ def analysis_entry(system: DiscreteSystem) -> dict:
                                               "symbols": sorted(an.loop.symbols)},
         "constants": [[subject, sorted(symbols)] for subject, symbols in an.constants],
         "params": list(an.params),
+        # the numpy functions of the exprs, as lambdify printed them (compiled at load: a
+        # twentieth of lambdify's printing)
+        "code": [[list(names), numpy_source(f)] for names, f in _numeric_parts(list(an.exprs))],
     }
 
 
@@ -359,8 +363,11 @@ def _from_entry(d: dict) -> _Analysis:
     loop = None if lp is None else _Loop(tuple(lp["states"]), tuple(lp["parts"]),
                                          frozenset(lp["symbols"]))
     constants = tuple((subject, frozenset(symbols)) for subject, symbols in d["constants"])
-    return _Analysis(args, _numeric(args, exprs), blocks, loop, constants, tuple(d["params"]),
-                     tuple(exprs))
+    parts = [(tuple(names), numpy_function_from_source(code)) for names, code in d["code"]]
+    if len(parts) != len(exprs):
+        raise ValueError("stored analysis: one function per expression expected")
+    return _Analysis(args, _numeric(args, exprs, parts), blocks, loop, constants,
+                     tuple(d["params"]), tuple(exprs))
 
 
 @lru_cache(maxsize=512)
@@ -371,10 +378,15 @@ def _lambdified(expr) -> tuple[tuple[str, ...], Callable]:
     return names, numpy_function([_real(n) for n in names], expr, ordered=False)
 
 
-def _numeric(args: tuple[str, ...], exprs: list) -> Callable:
-    """values (in the order of ``args``) -> every expression of ``exprs``, evaluated."""
-    parts = [_lambdified(sp.ImmutableMatrix(e) if isinstance(e, sp.MatrixBase)
-                         else sp.Tuple(*e) if isinstance(e, list) else e) for e in exprs]
+def _numeric_parts(exprs: list) -> list[tuple[tuple[str, ...], Callable]]:
+    return [_lambdified(sp.ImmutableMatrix(e) if isinstance(e, sp.MatrixBase)
+                        else sp.Tuple(*e) if isinstance(e, list) else e) for e in exprs]
+
+
+def _numeric(args: tuple[str, ...], exprs: list, parts=None) -> Callable:
+    """values (in the order of ``args``) -> every expression of ``exprs``, evaluated (by
+    ``parts``, (names, function) per expression, when given: the stored ones)."""
+    parts = _numeric_parts(exprs) if parts is None else parts
 
     def fn(*values):
         env = dict(zip(args, values))

@@ -170,6 +170,26 @@ def numpy_function(args: Sequence[sp.Symbol], expr, ordered: bool = True) -> Cal
                        docstring_limit=0)
 
 
+def numpy_source(fn: Callable) -> str:
+    """The source of a function :func:`numpy_function` made (lambdify keeps it in linecache)."""
+    import inspect
+
+    return inspect.getsource(fn)
+
+
+def numpy_function_from_source(source: str) -> Callable:
+    """The function of a :func:`numpy_source` text, in lambdify's namespace for it (numpy by
+    its module name, as the printer qualifies every call)."""
+    import builtins
+
+    import numpy as np
+
+    scope = {"numpy": np, "builtins": builtins, "range": range}
+    exec(compile(source, "<lambdified>", "exec"), scope)  # noqa: S102 -- our own package data
+    (name,) = [k for k, v in scope.items() if callable(v) and k.startswith("_lambdifygenerated")]
+    return scope[name]
+
+
 def selected_symbols(expr: sp.Basic) -> set[str] | None:
     """The names an update only picks from (one symbol, or a Piecewise whose every branch is
     a symbol: a last-value register), or None when it computes anything."""
