@@ -93,10 +93,16 @@ def _where(py: Path, cwd: Path) -> dict[str, Path]:
             "from codegen.templates_dir import templates_dir\n"
             "for m in (asmcgen, codegen, firmware_sim): print(m.__name__, m.__file__)\n"
             "print('templates', templates_dir())\n")
+    out = _venv_python(py, code, cwd)
+    return {k: Path(v) for k, v in (line.split(" ", 1) for line in out.splitlines())}
+
+
+def _venv_python(py: Path, code: str, cwd: Path) -> str:
+    """The standard output of ``code`` run by the venv's python in ``cwd`` (it must succeed)."""
     p = subprocess.run([str(py), "-c", code], cwd=cwd, capture_output=True, text=True,
                        env=_clean_env())
     assert p.returncode == 0, p.stderr
-    return {k: Path(v) for k, v in (line.split(" ", 1) for line in p.stdout.splitlines())}
+    return p.stdout
 
 
 @pytest.fixture(scope="session")
@@ -194,12 +200,10 @@ def test_installed_package_uses_the_committed_derivation(venv, outside):
             "s = derive_controller('smc', 'tustin', 1e-3, True)\n"
             "print(derived_laws.PATH, derived_laws._stored() is not None, "
             "derived_laws.analysis(s) is not None)\n")
-    p = subprocess.run([str(venv), "-c", code], cwd=outside, capture_output=True, text=True,
-                       env=_clean_env())
-    assert p.returncode == 0, p.stderr
-    path, stored, analysis = p.stdout.split()
+    out = _venv_python(venv, code, outside)
+    path, stored, analysis = out.split()
     assert venv.parent.parent.resolve() in Path(path).resolve().parents, path
-    assert (stored, analysis) == ("True", "True"), p.stdout
+    assert (stored, analysis) == ("True", "True"), out
 
 
 # -- the user's commands, installed ---------------------------------------------------------
