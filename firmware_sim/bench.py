@@ -27,7 +27,7 @@ from codegen import controllers as registry
 from codegen.generate import render_drop, write_drop
 from codegen.params import Params
 from firmware_sim import drops
-from firmware_sim.c_loop import CLoop
+from firmware_sim.c_loop import CLoop, host_isa_flags
 from firmware_sim.cbuild import c_controllers
 from firmware_sim.closed_loop import simulate
 from firmware_sim.pil import (OPT_LEVELS, TARGETS, cross_build, section_sizes, selftest_cost,
@@ -191,7 +191,7 @@ def host_throughput(params: Params, repeat: int = 3) -> dict[str, float]:
     return out | batch_throughput(loop, repeat)
 
 
-BATCH_RUNS = 64  # runs per call of the batch loop in the bench (4 blocks of 16)
+BATCH_RUNS = 64  # runs per call of the batch loop in the bench (2 blocks of c_batch.WIDTH = 32)
 
 
 def batch_throughput(loop: CLoop, repeat: int = 3) -> dict[str, float]:
@@ -239,7 +239,9 @@ def host_text(host: dict[str, float]) -> str:
                 "in the same run):",
                 f"  scalar {scalar:.2f} M; batch (bit for bit) {batch:.2f} M, {ratio:.1f}x; "
                 f"target >= {BATCH_TARGET[0] / 1e6:.0f} M and >= {BATCH_TARGET[1]:.0f}x: "
-                + ("met" if met else "not met")]
+                + ("met" if met else "not met"),
+                f"  both loops built with {' '.join(host_isa_flags()) or 'no vector ISA flags'}"
+                " (c_loop.host_isa_flags: AVX-512 where the CPU has it, else AVX2 + FMA)"]
     return "\n".join(out)
 
 

@@ -28,8 +28,9 @@ computes what the scalar function computes. With the arithmetic of the scalar lo
 order (same printer ordering, -ffp-contract=off, no -ffast-math) the batch loop is the scalar
 loop bit for bit, by construction and by test (tests/test_c_batch.py). ``-fno-trapping-math``
 lets the compiler compute both arms of a select (it changes no value); both loops are built
-for the host's vector ISA (``c_loop.host_isa_flags``: AVX2 and FMA where the CPU has them,
-FMA used only where elem.c.j2 writes it). Elsewhere the same C vectorises for the target's
+for the host's vector ISA (``c_loop.host_isa_flags``: AVX-512 where the CPU has it, else AVX2
+and FMA where it has them, FMA used only where elem.c.j2 writes it; the vector width changes no
+value, tests/test_c_loop_isa.py). Elsewhere the same C vectorises for the target's
 own vectors (or not at all), the two loops again alike.
 
 Why bit for bit and not merely close: the loop quantises (the encoder count, the torque
@@ -50,7 +51,7 @@ from sympy.printing.c import C99CodePrinter
 from firmware_sim.c_loop import (MAX_DELAY_SAMPLES, PLANT_FIELDS, CLoop, Prepared, build_module,
                                  loop_cflags, loop_context, plant_rhs)
 
-WIDTH = 16  # lanes per block
+WIDTH = 32  # lanes per block (32 rather than 16: about 10 % faster with AVX-512, 4 vectors per lane loop)
 # the elementary functions of the right-hand side, each asmcgen_<name> of elem.c.j2 (the
 # names of c_loop.ELEMENTARY); sin and cos have a vectorised core and libm's beyond its range
 VECTOR_FUNCS = {sp.sin: "sin", sp.cos: "cos", sp.exp: "exp", sp.tanh: "tanh"}

@@ -111,12 +111,21 @@ def _cpu_has(flag: str) -> bool:
         return False
 
 
+AVX2 = ("-mavx2", "-mfma")
+AVX512 = (*AVX2, "-mavx512f", "-mavx512dq", "-mavx512vl", "-mprefer-vector-width=512")
+
+
 def host_isa_flags() -> tuple[str, ...]:
-    """``-mavx2 -mfma`` on an x86-64 CPU that has both, else nothing: the scalar and the batch
-    loop are built with the same (4 doubles per vector; FMA only where elem.c.j2 writes it,
-    ``-ffp-contract=off`` stays, so the flags change no other value)."""
+    """The host's vector ISA for the C loops, the scalar and the batch loop alike: on an
+    x86-64 CPU with AVX2 and FMA, ``-mavx2 -mfma`` (4 doubles per vector), and with AVX-512
+    (F, DQ, VL) as well, those and 512-bit vectors (8 doubles per vector: the batch loop runs
+    about 1.4x faster); else nothing. FMA only where elem.c.j2 writes it (``-ffp-contract=off``
+    stays), so the vector width changes no value: tests/test_c_loop_isa.py holds the scalar
+    loop built for AVX-512 against the one built for AVX2, bit for bit."""
     x86 = platform.machine() in ("x86_64", "AMD64")
-    return ("-mavx2", "-mfma") if x86 and _cpu_has("avx2") and _cpu_has("fma") else ()
+    if not (x86 and _cpu_has("avx2") and _cpu_has("fma")):
+        return ()
+    return AVX512 if all(_cpu_has(f) for f in ("avx512f", "avx512dq", "avx512vl")) else AVX2
 
 
 def loop_cflags() -> tuple[str, ...]:
