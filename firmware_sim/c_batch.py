@@ -51,7 +51,8 @@ from sympy.printing.c import C99CodePrinter
 from firmware_sim.c_loop import (MAX_DELAY_SAMPLES, PLANT_FIELDS, CLoop, Prepared, build_module,
                                  loop_cflags, loop_context, plant_rhs)
 
-WIDTH = 32  # lanes per block (32 rather than 16: about 10 % faster with AVX-512, 4 vectors per lane loop)
+# lanes per block: 32 rather than 16 is about 10 % faster with AVX-512 (4 vectors per lane loop)
+WIDTH = 32
 # the elementary functions of the right-hand side, each asmcgen_<name> of elem.c.j2 (the
 # names of c_loop.ELEMENTARY); sin and cos have a vectorised core and libm's beyond its range
 VECTOR_FUNCS = {sp.sin: "sin", sp.cos: "cos", sp.exp: "exp", sp.tanh: "tanh"}
