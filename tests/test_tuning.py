@@ -235,6 +235,31 @@ def test_params_compute_refuses_an_unstable_observer(tmp_path):
         assert bytes(mod.ffi.buffer(out)) == b"\x5a" * mod.ffi.sizeof("asmc_dob_params_t")
 
 
+def test_params_compute_refuses_a_value_outside_its_format(params, tmp_path):
+    """The FORMAT check, the backstop behind the formats' design over the box (which the
+    ranges alone never reach): the drop's context with one field's raw window cut just below
+    its nominal value (the templates see plain data). params_compute() refuses the nominal
+    tuning with FORMAT and leaves the struct untouched; a tuning whose field is inside the cut
+    window (lambda at the low end of its range) is still computed."""
+    ctx = drop_context(params, "fixed", ["asmc_dob"])
+    (c,) = ctx["controllers"]
+    lam = params["asmc_dob.lambda_rad_s"]
+    (c1,) = [f for f in c["tuning"]["fields"] if f["name"] == "c1"]  # lambda^2
+    nominal_raw = quantise(lam ** 2, c1["frac"])
+    assert c1["lo_raw"] < nominal_raw <= c1["hi_raw"]
+    c1["hi_raw"] = nominal_raw - 1
+    write_drop(render_drop(ctx), tmp_path / "d")
+    mod = build(tmp_path / "d", cache=tmp_path / "c")
+    codes = mod.manifest["controllers"]["asmc_dob"]["tuning"]["codes"]
+    code, out = _compute(mod, "asmc_dob", {})
+    assert code == codes["format"]
+    assert bytes(mod.ffi.buffer(out)) == b"\x5a" * mod.ffi.sizeof("asmc_dob_params_t")
+    (lo, _hi), = [f["range"] for f in mod.manifest["controllers"]["asmc_dob"]["tuning"]["fields"]
+                 if f["name"] == "lambda_rad_s"]
+    code, out = _compute(mod, "asmc_dob", {"lambda_rad_s": lo})
+    assert code == codes["ok"] and out.c1 == quantise(lo ** 2, c1["frac"])
+
+
 @pytest.mark.parametrize("name", CONTROLLERS)
 def test_fixed_step_on_random_tunings_equals_the_model_bit_for_bit(params, tuned, name):
     """20 parameter sets across the box: params_compute() gives the generator's quantised
