@@ -296,7 +296,7 @@ def table_text(rows: list[dict[str, Any]], variants: Sequence[dict[str, Any]] = 
     chosen optimisation per core, the issue's target rows."""
     from codegen.cost_table import chosen_lines
 
-    head = (f"{'core':<14}{'numeric':<9}{'opt':<5}{'controller':<10}{'params':<8}{'instr mean':>11}"
+    head = (f"{'core':<14}{'numeric':<9}{'opt':<5}{'controller':<11}{'params':<8}{'instr mean':>11}"
             f"{'worst':>7}{'cyc mean':>9}{'worst':>7}{'WS':>3}{'worst@WS':>9}{'ROM B':>7}"
             f"{'RAM B':>7}{'stack B':>9}{'CPU% 0WS':>9}{'@WS':>7}  chosen")
     out = [head]
@@ -304,7 +304,7 @@ def table_text(rows: list[dict[str, Any]], variants: Sequence[dict[str, Any]] = 
         if "variant" in r and r is variants[0]:
             out += ["", "variants:"]
         tag = f"  ({r['variant']})" if "variant" in r else ""
-        out.append(f"{r['target']:<14}{r['numeric']:<9}{r['opt']:<5}{r['controller']:<10}"
+        out.append(f"{r['target']:<14}{r['numeric']:<9}{r['opt']:<5}{r['controller']:<11}"
                    f"{r.get('params', 'runtime'):<8}"
                    f"{r['instructions_mean']:>11.0f}{r['instructions_worst']:>7}"
                    f"{r['cycles_mean']:>9.0f}{r['cycles_worst']:>7}{r['wait_states']:>3}"
