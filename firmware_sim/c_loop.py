@@ -35,7 +35,8 @@ from codegen import controllers as registry
 from codegen.params import Params
 from codegen.backends import get_backend
 from codegen.files import atomic_write
-from firmware_sim.cbuild import DEFAULT_CACHE, HOST_CFLAGS, cached_drop, cached_extension
+from firmware_sim.cbuild import (DEFAULT_CACHE, HOST_CFLAGS, cached_drop, cached_extension,
+                                 host_cpu_flags)
 from firmware_sim.scenarios import Scenario, build_scenario
 
 PLANT_FIELDS = ("inv_inertia", "damping", "r", "fc", "inv_vs", "kc", "cc", "inv_tau", "tmax",
@@ -103,14 +104,6 @@ def plant_rhs_c() -> tuple[list[tuple[str, str]], str, str]:
     return [(n.name, pr.doprint(e)) for n, e in shared], pr.doprint(domega), pr.doprint(dtorque)
 
 
-def _cpu_has(flag: str) -> bool:
-    try:
-        return any(flag in line.split() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                   if line.startswith("flags"))
-    except OSError:
-        return False
-
-
 AVX2 = ("-mavx2", "-mfma")
 AVX512 = (*AVX2, "-mavx512f", "-mavx512dq", "-mavx512vl", "-mprefer-vector-width=512")
 
@@ -123,9 +116,10 @@ def host_isa_flags() -> tuple[str, ...]:
     stays), so the vector width changes no value: tests/test_c_loop_isa.py holds the scalar
     loop built for AVX-512 against the one built for AVX2, bit for bit."""
     x86 = platform.machine() in ("x86_64", "AMD64")
-    if not (x86 and _cpu_has("avx2") and _cpu_has("fma")):
+    cpu = host_cpu_flags()
+    if not (x86 and {"avx2", "fma"} <= cpu):
         return ()
-    return AVX512 if all(_cpu_has(f) for f in ("avx512f", "avx512dq", "avx512vl")) else AVX2
+    return AVX512 if {"avx512f", "avx512dq", "avx512vl"} <= cpu else AVX2
 
 
 def loop_cflags() -> tuple[str, ...]:

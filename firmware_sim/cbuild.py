@@ -26,6 +26,19 @@ HOST_CFLAGS = ("-std=c99", "-O2", "-ffp-contract=off")
 DEFAULT_CACHE = Path(os.environ.get("ASMCGEN_BUILD_DIR", Path.home() / ".cache" / "asmcgen"))
 
 
+@functools.cache
+def host_cpu_flags() -> frozenset[str]:
+    """The feature flags of the host CPU as Linux lists them (``flags`` in /proc/cpuinfo:
+    ``avx2``, ``fma``, ``avx512f`` ...); empty where there is no such file. Read once per
+    process."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return frozenset()
+    return frozenset(w for line in lines if line.startswith("flags")
+                     for w in line.split(":", 1)[-1].split())
+
+
 def drop_digest(drop: Path) -> str:
     h = hashlib.sha256()
     for f in sorted(Path(drop).iterdir()):

@@ -40,6 +40,7 @@ from codegen.backends import get_backend
 from codegen.backends.inputs import input_ranges
 from codegen.status import STATUS_INPUT_FAULT, STATUS_INPUT_RANGE
 from firmware_sim import drops
+from firmware_sim.cbuild import host_cpu_flags
 from firmware_sim.physics import axis_constants
 from firmware_sim.pil import WARNINGS
 
@@ -73,12 +74,7 @@ def host_has_fma() -> bool:
     ``-mfma`` (the x86-64 baseline has no fused multiply-add)."""
     import platform
 
-    if platform.machine() not in ("x86_64", "AMD64"):
-        return False
-    try:
-        return " fma " in f" {Path('/proc/cpuinfo').read_text()} ".replace("\n", " ")
-    except OSError:
-        return False
+    return platform.machine() in ("x86_64", "AMD64") and "fma" in host_cpu_flags()
 
 
 def full_configs(compilers: Sequence[str] = COMPILERS) -> list[Config]:
