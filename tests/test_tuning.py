@@ -31,6 +31,7 @@ from firmware_sim.references import make_controller
 CONTROLLERS = controllers.names()
 N_SETS = 20
 PER_STEP_RTOL = {"float64": 1e-12, "float32": 2e-5}  # as tests/test_generated_c.py
+FILL = b"\x5a"  # what _compute fills the struct with, so that an untouched one shows
 OUT_FIELDS = ("torque", "theta_d", "error", "s", "k", "td_hat")
 
 
@@ -72,8 +73,13 @@ def _compute(mod, name, values):
     for k, v in values.items():
         setattr(t, k, v)
     out = ffi.new(f"{name}_params_t *")
-    ffi.buffer(out)[:] = b"\x5a" * ffi.sizeof(f"{name}_params_t")
+    ffi.buffer(out)[:] = FILL * ffi.sizeof(f"{name}_params_t")
     return getattr(lib, f"{name}_params_compute")(t, out), out
+
+
+def _untouched(mod, name, out) -> bool:
+    """Whether ``out`` (from :func:`_compute`) still holds only its 0x5a fill."""
+    return bytes(mod.ffi.buffer(out)) == FILL * mod.ffi.sizeof(f"{name}_params_t")
 
 
 def _params_at(params, b, values):
@@ -206,7 +212,6 @@ def test_params_compute_refuses_and_leaves_the_struct_untouched(tuned, numeric, 
     codes = mod.manifest["controllers"][name]["tuning"]["codes"]
     fields = mod.manifest["controllers"][name]["tuning"]["fields"]
     assert fields, name
-    untouched = b"\x5a" * mod.ffi.sizeof(f"{name}_params_t")
     for f in fields:
         lo, hi = f["range"]
         for v, why in ((math.nan, "not_finite"), (math.inf, "not_finite"),
@@ -214,7 +219,7 @@ def test_params_compute_refuses_and_leaves_the_struct_untouched(tuned, numeric, 
                        (math.nextafter(hi, math.inf), "out_of_range")):
             code, out = _compute(mod, name, {f["name"]: v})
             assert code == codes[why], (f["name"], v)
-            assert bytes(mod.ffi.buffer(out)) == untouched
+            assert _untouched(mod, name, out)
         for v in (lo, hi):
             assert _compute(mod, name, {f["name"]: v})[0] == codes["ok"], (f["name"], v)
     fn = getattr(mod.lib, f"{name}_params_compute")
@@ -232,7 +237,7 @@ def test_params_compute_refuses_an_unstable_observer(tmp_path):
     for v in (2000.0, 2500.0, 3000.0):
         code, out = _compute(mod, "asmc_dob", {"observer_gain_rad_s": v})
         assert code == codes["unstable"]
-        assert bytes(mod.ffi.buffer(out)) == b"\x5a" * mod.ffi.sizeof("asmc_dob_params_t")
+        assert _untouched(mod, "asmc_dob", out)
 
 
 def test_params_compute_refuses_a_value_outside_its_format(params, tmp_path):
@@ -253,7 +258,7 @@ def test_params_compute_refuses_a_value_outside_its_format(params, tmp_path):
     codes = mod.manifest["controllers"]["asmc_dob"]["tuning"]["codes"]
     code, out = _compute(mod, "asmc_dob", {})
     assert code == codes["format"]
-    assert bytes(mod.ffi.buffer(out)) == b"\x5a" * mod.ffi.sizeof("asmc_dob_params_t")
+    assert _untouched(mod, "asmc_dob", out)
     (lo, _hi), = [f["range"] for f in mod.manifest["controllers"]["asmc_dob"]["tuning"]["fields"]
                  if f["name"] == "lambda_rad_s"]
     code, out = _compute(mod, "asmc_dob", {"lambda_rad_s": lo})
