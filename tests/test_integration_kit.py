@@ -145,16 +145,18 @@ applib.elf: app.c $(ASMCGEN_LIB) $(ASMCGEN_SELFTEST_LIB)
 
 
 def _make(work: Path, target: str, variant: str, *, call: int, drop: Path, cc="gcc",
-          cflags="-O2", ldflags="", extra="", sensors=0, overrides=()):
+          cflags="-O2", ldflags="", extra="", sensors=0, overrides=(), default_goal=False):
     """Build ``target`` with the fragment in its own folder (one per variant: make does not
-    rebuild on a change of flags)."""
+    rebuild on a change of flags); ``default_goal``: by a plain ``make``, ``target`` being the
+    first rule of the project's Makefile (the fragment, included before it, must not take
+    the default goal)."""
     d = work / variant
     d.mkdir(parents=True, exist_ok=True)
     (d / "app.c").write_text(APP)
     (d / "Makefile").write_text(MAKEFILE.format(drop=drop, cflags=cflags))
     ctype = _manifest(drop)["controllers"]["asmc_dob"]["inputs"][0]["ctype"]
     ar = "ar" if cc == "gcc" else cc.replace("gcc", "ar")
-    _run(["make", "-s", "-C", str(d), target, f"CC={cc}", f"AR={ar}", f"CALL={call}",
+    _run(["make", "-s", "-C", str(d), *([] if default_goal else [target]), f"CC={cc}", f"AR={ar}", f"CALL={call}",
           f"SENSORS={sensors}", f"DEV_T={ctype}", f"LDFLAGS={ldflags}", f"EXTRA={extra}",
           *overrides])
     return d / target
@@ -170,7 +172,7 @@ def test_make_fragment_links_and_drops_the_unused_vectors_on_the_host(drops, tmp
     kw = dict(drop=drop, extra="-DHOSTED")
     backend_flags = " ".join(f for f, _, _ in get_backend(numeric).cflags)
 
-    exe = _make(tmp_path, "app.elf", "none", call=0, **kw)
+    exe = _make(tmp_path, "app.elf", "none", call=0, default_goal=True, **kw)
     assert _vector_symbols("nm", exe) == set()
     exe = _make(tmp_path, "app.elf", "one", call=1, **kw)
     assert _vector_symbols("nm", exe) == {"asmc_dob"}

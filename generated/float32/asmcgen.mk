@@ -50,6 +50,10 @@ ASMCGEN_LIB := $(ASMCGEN_BUILD)/libasmcgen.a
 ASMCGEN_SELFTEST_LIB := $(ASMCGEN_BUILD)/libasmcgen_selftest.a
 ASMCGEN_PARAMS_LIB := $(ASMCGEN_BUILD)/libasmcgen_params.a
 
+# The rules below leave the project's default goal as it was: included before the project's
+# own rules, the fragment's first library would otherwise be what a plain `make` builds.
+ASMCGEN_DEFAULT_GOAL := $(.DEFAULT_GOAL)
+
 $(ASMCGEN_BUILD)/%.o: $(ASMCGEN_DIR)/%.c $(ASMCGEN_HEADERS)
 	@mkdir -p $(@D)
 	$(CC) $(CFLAGS) $(ASMCGEN_CFLAGS) $(ASMCGEN_INCLUDES) -c $< -o $@
@@ -62,3 +66,5 @@ $(ASMCGEN_SELFTEST_LIB): $(ASMCGEN_SELFTEST_OBJECTS)
 
 $(ASMCGEN_PARAMS_LIB): $(ASMCGEN_PARAMS_OBJECTS)
 	$(AR) rcs $@ $^
+
+.DEFAULT_GOAL := $(ASMCGEN_DEFAULT_GOAL)
