@@ -240,6 +240,9 @@ def test_fixed_selftest_passes(fixed_mod):
     dev = fixed_mod.ffi.new("int32_t *")
     assert fixed_mod.lib.asmcgen_selftest(dev) == 0
     assert dev[0] == 0
+    # max_dev NULL: the same result, nothing written (the header says so)
+    assert fixed_mod.lib.asmcgen_selftest(fixed_mod.ffi.NULL) == 0
+    assert fixed_mod.lib.asmc_dob_selftest(fixed_mod.ffi.NULL) == 0
 
 
 def test_out_of_range_inputs_saturate_and_flag(params, fixed_mod):

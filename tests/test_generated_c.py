@@ -278,6 +278,9 @@ def test_selftest_passes_on_host(built, numeric):
     assert 0.0 <= dev[0] <= 1.0
     for name in CONTROLLERS:
         assert getattr(mod.lib, f"{name}_selftest")(dev) == 0
+        # max_dev NULL: the same result, nothing written (the header says so)
+        assert getattr(mod.lib, f"{name}_selftest")(mod.ffi.NULL) == 0
+    assert mod.lib.asmcgen_selftest(mod.ffi.NULL) == 0
 
 
 def test_selftest_detects_a_wrong_parameter(built):

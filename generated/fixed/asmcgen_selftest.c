@@ -6,6 +6,7 @@
  * (parameter values, numeric type fixed, controllers pid, pid_ff, smc, asmc_dob).
  * Regenerate with: asmcgen generate --numeric fixed --controller all --cost generated/COST.md --config parameters.toml
  */
+#include <stddef.h>
 #include <stdint.h>
 
 #include "asmcgen_selftest.h"
@@ -90,7 +91,9 @@ int32_t pid_selftest(int32_t *max_dev)
     for (i = 0u; i < PID_GUARD_COUNT; ++i) {
         failures += pid_case(&st, &pid_guards[i], &worst);
     }
-    *max_dev = worst;
+    if (max_dev != NULL) {
+        *max_dev = worst;
+    }
     return failures;
 }
 
@@ -158,7 +161,9 @@ int32_t pid_ff_selftest(int32_t *max_dev)
     for (i = 0u; i < PID_FF_GUARD_COUNT; ++i) {
         failures += pid_ff_case(&st, &pid_ff_guards[i], &worst);
     }
-    *max_dev = worst;
+    if (max_dev != NULL) {
+        *max_dev = worst;
+    }
     return failures;
 }
 
@@ -228,7 +233,9 @@ int32_t smc_selftest(int32_t *max_dev)
     for (i = 0u; i < SMC_GUARD_COUNT; ++i) {
         failures += smc_case(&st, &smc_guards[i], &worst);
     }
-    *max_dev = worst;
+    if (max_dev != NULL) {
+        *max_dev = worst;
+    }
     return failures;
 }
 
@@ -308,7 +315,9 @@ int32_t asmc_dob_selftest(int32_t *max_dev)
     for (i = 0u; i < ASMC_DOB_GUARD_COUNT; ++i) {
         failures += asmc_dob_case(&st, &asmc_dob_guards[i], &worst);
     }
-    *max_dev = worst;
+    if (max_dev != NULL) {
+        *max_dev = worst;
+    }
     return failures;
 }
 
@@ -325,6 +334,8 @@ int32_t asmcgen_selftest(int32_t *max_dev)
     worst = (d > worst) ? d : worst;
     failures += asmc_dob_selftest(&d);
     worst = (d > worst) ? d : worst;
-    *max_dev = worst;
+    if (max_dev != NULL) {
+        *max_dev = worst;
+    }
     return failures;
 }

@@ -16,22 +16,23 @@ extern "C" {
 #endif
 
 /** Replay pid's vectors. Returns the number of failing cases (0 = pass) and writes the
- *  largest deviation found, in LSB (0 passes: bit for bit), to *max_dev. */
+ *  largest deviation found, in LSB (0 passes: bit for bit), to *max_dev (NULL: not written). */
 int32_t pid_selftest(int32_t *max_dev);
 
 /** Replay pid_ff's vectors. Returns the number of failing cases (0 = pass) and writes the
- *  largest deviation found, in LSB (0 passes: bit for bit), to *max_dev. */
+ *  largest deviation found, in LSB (0 passes: bit for bit), to *max_dev (NULL: not written). */
 int32_t pid_ff_selftest(int32_t *max_dev);
 
 /** Replay smc's vectors. Returns the number of failing cases (0 = pass) and writes the
- *  largest deviation found, in LSB (0 passes: bit for bit), to *max_dev. */
+ *  largest deviation found, in LSB (0 passes: bit for bit), to *max_dev (NULL: not written). */
 int32_t smc_selftest(int32_t *max_dev);
 
 /** Replay asmc_dob's vectors. Returns the number of failing cases (0 = pass) and writes the
- *  largest deviation found, in LSB (0 passes: bit for bit), to *max_dev. */
+ *  largest deviation found, in LSB (0 passes: bit for bit), to *max_dev (NULL: not written). */
 int32_t asmc_dob_selftest(int32_t *max_dev);
 
-/** All controllers of the drop; the sum of the failing cases. */
+/** All controllers of the drop; the sum of the failing cases (max_dev: the largest of theirs,
+ *  NULL: not written). */
 int32_t asmcgen_selftest(int32_t *max_dev);
 
 #ifdef __cplusplus

@@ -7,6 +7,7 @@
  * Regenerate with: asmcgen generate --numeric float32 --controller all --cost generated/COST.md --config parameters.toml
  */
 #include <stdbool.h>
+#include <stddef.h>
 #include <stdint.h>
 
 #include "asmcgen_selftest.h"
@@ -131,7 +132,9 @@ int32_t pid_selftest(float *max_dev)
         failures += pid_case(&st, &v, pid_guard_out_tol, pid_guard_state_tol,
                              &worst);
     }
-    *max_dev = worst;
+    if (max_dev != NULL) {
+        *max_dev = worst;
+    }
     return failures;
 }
 
@@ -206,7 +209,9 @@ int32_t pid_ff_selftest(float *max_dev)
         failures += pid_ff_case(&st, &v, pid_ff_guard_out_tol, pid_ff_guard_state_tol,
                                 &worst);
     }
-    *max_dev = worst;
+    if (max_dev != NULL) {
+        *max_dev = worst;
+    }
     return failures;
 }
 
@@ -281,7 +286,9 @@ int32_t smc_selftest(float *max_dev)
         failures += smc_case(&st, &v, smc_guard_out_tol, smc_guard_state_tol,
                              &worst);
     }
-    *max_dev = worst;
+    if (max_dev != NULL) {
+        *max_dev = worst;
+    }
     return failures;
 }
 
@@ -358,7 +365,9 @@ int32_t asmc_dob_selftest(float *max_dev)
         failures += asmc_dob_case(&st, &v, asmc_dob_guard_out_tol, asmc_dob_guard_state_tol,
                                   &worst);
     }
-    *max_dev = worst;
+    if (max_dev != NULL) {
+        *max_dev = worst;
+    }
     return failures;
 }
 
@@ -375,6 +384,8 @@ int32_t asmcgen_selftest(float *max_dev)
     worst = (d > worst) ? d : worst;
     failures += asmc_dob_selftest(&d);
     worst = (d > worst) ? d : worst;
-    *max_dev = worst;
+    if (max_dev != NULL) {
+        *max_dev = worst;
+    }
     return failures;
 }
