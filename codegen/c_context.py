@@ -218,14 +218,19 @@ def _specialise(expr: sp.Basic, known, facts):
     return new
 
 
-def _flow_block(system: DiscreteSystem, printer, ctypes: Mapping[str, str]) -> dict[str, Any]:
-    """The step as blocks (codegen.flow) split on the law's gates, printed: statements, then
-    a split or, in a leaf, what it tests for finiteness, stores and outputs."""
+def flow_tree(system: DiscreteSystem) -> Block:
+    """The step as blocks (codegen.flow) split on the law's gates, on SymPy payloads; its
+    roots are the outputs, the flags and every state's next value."""
     roots = ([s.name for s in system.outputs] + [s.name for s in system.flags]
              + [f"{s.name}_next" for s in system.states])
-    tree = plan([(s.name, e) for s, e in system.step], system.continuous.gates, roots,
+    return plan([(s.name, e) for s, e in system.step], system.continuous.gates, roots,
                 lambda e: [s.name for s in e.free_symbols], _specialise)
-    return _hoisted_outputs(_printed(tree, system, printer, ctypes, {}))
+
+
+def _flow_block(system: DiscreteSystem, printer, ctypes: Mapping[str, str]) -> dict[str, Any]:
+    """The flow tree, printed: statements, then a split or, in a leaf, what it tests for
+    finiteness, stores and outputs."""
+    return _hoisted_outputs(_printed(flow_tree(system), system, printer, ctypes, {}))
 
 
 def _printed_leaves(b: dict[str, Any]) -> list[dict[str, Any]]:
