@@ -3,7 +3,8 @@
     python benchmarks/m4f_floor.py [--controller asmc_dob] [--set key=value ...]
 
 Prints, per path of the step's flow structure, the lower bound of firmware_sim/floor.py (its
-docstring gives the rules) next to what the committed-style drop costs (GCC, -O2 and -Os, the
+docstring gives the rules; "fpu": the bound for code that compares and selects in the FPU)
+next to what the committed-style drop costs (GCC, -O2 and -Os, the
 bench's cycle model), and both averaged over the bench's golden cases. The gap is what a
 better implementation could at most win; the floor is what no implementation can go below.
 """
@@ -59,17 +60,17 @@ def main() -> None:
     print(f"{args.controller} float32, Cortex-M4F, 0 wait states: floor (any implementation) "
           f"and GCC")
     head = "".join(f"{'cyc ' + o:>10}{'ins ' + o:>10}" for o in OPT_LEVELS)
-    print(f"  {'path':<38}{'cases':>6}{'floor cyc':>10}{'floor ins':>10}{head}")
+    print(f"  {'path':<38}{'cases':>6}{'floor cyc':>10}{'fpu cyc':>10}{'floor ins':>10}{head}")
     for f in floors:
         n = got[OPT_LEVELS[0]][0].get(f.label, (0, 0, 0))[2]
         cells = "".join(f"{got[o][0][f.label][0]:>10.1f}{got[o][0][f.label][1]:>10.1f}"
                         if f.label in got[o][0] else f"{'-':>10}{'-':>10}" for o in OPT_LEVELS)
-        print(f"  {f.label:<38}{n:>6}{f.cycles:>10}{f.instructions:>10}{cells}")
+        print(f"  {f.label:<38}{n:>6}{f.cycles:>10}{f.cycles_fpu:>10}{f.instructions:>10}{cells}")
     statuses = got[OPT_LEVELS[0]][2]
-    fc, fi = mean_floor(floors, statuses)
+    fc, fi, ff = mean_floor(floors, statuses)
     cells = "".join(f"{got[o][1][0]:>10.1f}{got[o][1][1]:>10.1f}" for o in OPT_LEVELS)
     print(f"  {'mean over the golden cases':<38}{sum(statuses.values()):>6}{fc:>10.1f}"
-          f"{fi:>10.1f}{cells}")
+          f"{ff:>10.1f}{fi:>10.1f}{cells}")
     print("  per path: read/written words, arithmetic, comparisons, selections, VMLA folds")
     for f in floors:
         print(f"    {f.label:<36}{f.words_read:>4}{f.words_written:>4}{f.arith:>5}"

@@ -24,10 +24,12 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from codegen import controllers as registry
+from codegen.derive_control import system_for
 from codegen.generate import render_drop, write_drop
 from codegen.params import Params
 from firmware_sim import drops
 from firmware_sim.c_loop import CLoop, host_isa_flags
+from firmware_sim.floor import mean_floor, path_floors
 from firmware_sim.cbuild import c_controllers
 from firmware_sim.closed_loop import simulate
 from firmware_sim.pil import (OPT_LEVELS, TARGETS, cross_build, section_sizes, selftest_cost,
@@ -51,6 +53,7 @@ def target_costs(params: Params, drops: dict[str, Path], work: Path,
     ts = params["controller.sample_time_s"]
     rows = []
     cases = {}
+    floors: dict[str, Any] = {}
     for tname in cores:
         target = TARGETS[tname]
         for opt in OPT_LEVELS:
@@ -86,8 +89,24 @@ def target_costs(params: Params, drops: dict[str, Path], work: Path,
                     "cpu_load_pct": round(100.0 * cost["cycles_worst_ws"] / period_cycles, 3),
                     "selftest_rom_bytes": st["rom_bytes"],
                     "selftest_stack_bytes": st["stack_bytes"],
+                    **(_floor_fields(params, name, cost["statuses"], floors)
+                       if tname == "cortex-m4f" and target.numeric == "float32"
+                       and params_binding == "runtime" else {}),
                 })
     return choose_opt(rows)
+
+
+def _floor_fields(params: Params, name: str, statuses: dict[int, int],
+                  cache: dict[str, Any]) -> dict[str, float]:
+    """The M4F floor of the float32 step (firmware_sim/floor.py) over the same cases: what
+    no implementation goes below, and what code that compares and selects in the FPU does
+    not go below. Runtime parameters only: with --params const a compiler may fold a
+    coefficient (x*1.0 is x), which the floor's count does not know."""
+    if name not in cache:
+        cache[name] = path_floors(system_for(params, name))
+    cycles, instructions, cycles_fpu = mean_floor(cache[name], statuses)
+    return {"floor_cycles_mean": round(cycles, 1), "floor_fpu_cycles_mean": round(cycles_fpu, 1),
+            "floor_instructions_mean": round(instructions, 1)}
 
 
 # Variant drops the bench measures besides the default ones: (label, parameter overrides,
@@ -131,7 +150,7 @@ def target_summary(rows: list[dict[str, Any]], variants: Sequence[dict[str, Any]
     """The issue's target rows that the target figures give (ASMC-DOB, every guard)."""
     def pick(core, field, opt=None, among=rows):
         vals = [r[field] for r in among if r["target"] == core and r["controller"] == "asmc_dob"
-                and (opt is None or r["opt"] == opt)]
+                and (opt is None or r["opt"] == opt) and field in r]
         return min(vals) if vals else None
 
     out = []
@@ -150,6 +169,13 @@ def target_summary(rows: list[dict[str, Any]], variants: Sequence[dict[str, Any]
         v = pick(core, field)
         if v is not None:
             out.append((label, f"{v:,.0f}"))
+        floor = {"instructions_mean": ("floor_instructions_mean",),
+                 "cycles_mean": ("floor_cycles_mean", "floor_fpu_cycles_mean")}[field]
+        got = [pick(core, f) for f in floor] if core == "cortex-m4f" else [None]
+        if all(g is not None for g in got):
+            what = "" if field == "instructions_mean" else " / FPU-resident code"
+            out.append((f"  floor, same cases: any implementation{what}",
+                        " / ".join(f"{g:,.1f}" for g in got)))
     for label, field in (("instructions mean", "instructions_mean"),
                          ("cycles mean at 0 WS", "cycles_mean")):
         v = pick("cortex-m0plus", field,

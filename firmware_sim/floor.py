@@ -28,6 +28,11 @@ least the cycle model (docs/cycle-model.md) charges any instruction sequence tha
 - the return, BX LR: 3 cycles. No register is saved, no branch is taken, no instruction
   waits for an operand or an address.
 
+``cycles_fpu`` charges the same the way the FPU compares and selects: VCMP + VMRS for every
+comparison (also of two words as read), and an IT or a branch in front of every conditional
+move and ORR (2 cycles for a selection, as IT + VMOV, or a branch + VMOV, cost): what code
+that keeps its values in FPU registers cannot go below.
+
 Each item is at most what the cheapest instruction sequence for it costs in the model, so
 the sum is a lower bound for the path, not an estimate: ``tests/test_floor.py`` holds it
 under the measured cost of every golden case of every controller at both optimisation
@@ -58,6 +63,7 @@ class PathFloor:
     gates: tuple[tuple[str, bool], ...]
     cycles: int
     instructions: int
+    cycles_fpu: int
     words_read: int
     words_written: int
     arith: int
@@ -230,7 +236,11 @@ def _floor(system: DiscreteSystem, gates, stmts, leaf: Block) -> PathFloor:
     stores = 2 + (_runs(stored, states) if stored else 0)  # outputs, status, states
     instructions = (loads + stores + arith - ops.n["vmla"] + compares
                     + ops.n["select"] + finite + guards + 1)
-    return PathFloor(tuple(gates), cycles, instructions, words_read, words_written, arith,
+    # the FPU's way: every comparison VCMP + VMRS, every conditional move and ORR behind an
+    # IT (or a branch): one more cycle for each
+    cycles_fpu = cycles + ops.n["compare_read"] + ops.n["select"] + varying
+    return PathFloor(tuple(gates), cycles, instructions, cycles_fpu, words_read, words_written,
+                     arith,
                      ops.n["compare"] + ops.n["compare_read"], ops.n["select"], ops.n["vmla"])
 
 
@@ -249,14 +259,16 @@ def floor_of(floors: list[PathFloor], status: int) -> PathFloor | None:
     raise ValueError(f"status {status:#x}: no path of the flow structure matches")
 
 
-def mean_floor(floors: list[PathFloor], statuses: Mapping[int, int]) -> tuple[float, float]:
-    """(cycles, instructions) of the floor averaged over cases with these statuses
-    (status -> number of cases); a fault counts 0."""
+def mean_floor(floors: list[PathFloor], statuses: Mapping[int, int]
+               ) -> tuple[float, float, float]:
+    """(cycles, instructions, cycles_fpu) of the floor averaged over cases with these
+    statuses (status -> number of cases); a fault counts 0."""
     n = sum(statuses.values())
-    c = i = 0
+    c = i = cf = 0
     for status, k in statuses.items():
         f = floor_of(floors, status)
         if f is not None:
             c += k * f.cycles
             i += k * f.instructions
-    return c / n, i / n
+            cf += k * f.cycles_fpu
+    return c / n, i / n, cf / n

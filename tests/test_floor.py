@@ -38,7 +38,7 @@ def test_no_case_costs_less_than_its_floor(m4f_builds, params, name):
                 continue
             taken.add(f.label)
             cycles, instructions = ctrl.cycles[-1].at(0), ctrl.instructions[-1]
-            assert cycles >= f.cycles, (opt, i, f.label, cycles, f.cycles)
+            assert cycles >= f.cycles_fpu >= f.cycles, (opt, i, f.label, cycles, f.cycles_fpu)
             assert instructions >= f.instructions, (opt, i, f.label, instructions,
                                                     f.instructions)
         assert taken == {f.label for f in floors}, (opt, taken)  # every path was held to it
@@ -74,6 +74,20 @@ def test_mean_floor_weights_the_paths(params):
     nominal = next(f for f in floors if all(not v for _, v in f.gates))
     fault = 1 << 3  # numeric fault: charged nothing
     assert mean_floor(floors, {0: 3, fault: 1}) == (3 * nominal.cycles / 4,
-                                                    3 * nominal.instructions / 4)
+                                                    3 * nominal.instructions / 4,
+                                                    3 * nominal.cycles_fpu / 4)
     with pytest.raises(ValueError, match="no path"):
         floor_of([nominal], 1)  # saturated: not this path
+
+
+def test_bench_prints_the_floor_under_the_m4f_rows(m4f_builds, params, drops, tmp_path):
+    from firmware_sim import bench
+    rows = bench.target_costs(params, drops, tmp_path, ["asmc_dob"], ["cortex-m4f"])
+    assert {r["opt"] for r in rows} == set(OPT_LEVELS)
+    for r in rows:  # the same cases at both levels: the same floor, under either
+        assert r["floor_cycles_mean"] < r["floor_fpu_cycles_mean"] < r["cycles_mean"]
+        assert r["floor_instructions_mean"] < r["instructions_mean"]
+        assert r["floor_cycles_mean"] == rows[0]["floor_cycles_mean"]
+    labels = [label for label, _ in bench.target_summary(rows)]
+    i = labels.index("M4F float32, cycles mean at 0 wait states (better of -O2/-Os)")
+    assert labels[i + 1].strip().startswith("floor, same cases: any implementation")
