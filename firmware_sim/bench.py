@@ -9,7 +9,8 @@ controller's object), RAM (.data + .bss + the state struct), stack of ``step`` (
 the worst-case cycles at the stated clock, and the controller's self-test: flash (its function
 and its golden vectors as linked) and stack (at the step's entry plus the step's own).
 ``choose_opt`` marks, per core and controller, the optimisation level with fewer worst-case
-cycles at the stated wait states.
+cycles at the stated wait states. On the M4F rows (runtime parameters) the floor of the same
+step over the same cases (``firmware_sim.floor``): what no implementation goes below.
 
 Host figures (this machine): closed-loop controller steps per second with the Python
 reference, the generated C through cffi (software in the loop), and plant and controller both
@@ -29,9 +30,9 @@ from codegen.generate import render_drop, write_drop
 from codegen.params import Params
 from firmware_sim import drops
 from firmware_sim.c_loop import CLoop, host_isa_flags
-from firmware_sim.floor import mean_floor, path_floors
 from firmware_sim.cbuild import c_controllers
 from firmware_sim.closed_loop import simulate
+from firmware_sim.floor import mean_floor, path_floors
 from firmware_sim.pil import (OPT_LEVELS, TARGETS, cross_build, section_sizes, selftest_cost,
                               step_cost)
 

@@ -33,10 +33,12 @@ comparison (also of two words as read), and an IT or a branch in front of every 
 move and ORR (2 cycles for a selection, as IT + VMOV, or a branch + VMOV, cost): what code
 that keeps its values in FPU registers cannot go below.
 
-Each item is at most what the cheapest instruction sequence for it costs in the model, so
-the sum is a lower bound for the path, not an estimate: ``tests/test_floor.py`` holds it
-under the measured cost of every golden case of every controller at both optimisation
-levels. Pure analysis: it reads the derivation, writes nothing.
+Each item is at most what the model charges the cheapest instruction sequence for it, so the
+sum is a lower bound, not an estimate, for code that does the step's operations (the printed
+C's, each rounding as it does) however it schedules and allocates them; bit tricks on the
+integer side could beat an item here and there, by a cycle or so. ``tests/test_floor.py``
+holds the bound under the measured cost of every golden case of every controller at both
+optimisation levels. Pure analysis: it reads the derivation, writes nothing.
 """
 from __future__ import annotations
 
