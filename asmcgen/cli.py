@@ -370,8 +370,9 @@ def _bench(args: argparse.Namespace) -> int:
         doc["generate"] = {label: bench.generate_time(numeric, overrides)
                            for label, numeric, overrides in bench.GENERATE_CASES[:4]}
         print("\nasmcgen generate, cold (new process), all controllers: wall / CPU (s)")
+        width = max(len(label) for label in doc["generate"]) + 2
         for label, r in doc["generate"].items():
-            print(f"  {label:<32}{r['wall_s']:>8.2f}{r['cpu_s']:>8.2f}"
+            print(f"  {label:<{width}}{r['wall_s']:>8.2f}{r['cpu_s']:>8.2f}"
                   + ("" if r["ok"] else f"  failed: {r['last']}"))
     if args.json:
         atomic_write(Path(args.json), (json.dumps(doc, indent=2) + "\n").encode())
