@@ -104,7 +104,12 @@ def _floor_fields(params: Params, name: str, statuses: dict[int, int],
     not go below. Runtime parameters only: with --params const a compiler may fold a
     coefficient (x*1.0 is x), which the floor's count does not know."""
     if name not in cache:
-        cache[name] = path_floors(system_for(params, name))
+        try:
+            cache[name] = path_floors(system_for(params, name))
+        except ValueError:  # a law (from a controller file) with an operation it has no rule for
+            cache[name] = None
+    if cache[name] is None:
+        return {}
     cycles, instructions, cycles_fpu = mean_floor(cache[name], statuses)
     return {"floor_cycles_mean": round(cycles, 1), "floor_fpu_cycles_mean": round(cycles_fpu, 1),
             "floor_instructions_mean": round(instructions, 1)}

@@ -132,6 +132,13 @@ class _Ops:
             return
         elif isinstance(e, sp.Abs):
             self.n["abs"] += 1
+        elif isinstance(e, sp.sign):  # sgn(x) alone: x > 0, x < 0, two selections
+            self.compare(e.args[0], sp.S.Zero, ">")
+            self.compare(e.args[0], sp.S.Zero, "<")
+            self.n["select"] += 2
+            return
+        elif isinstance(e, sp.Pow) and e.exp.is_Integer and int(e.exp) >= 2:
+            self.n["mul"] += int(e.exp) - 1  # the printer's repeated product
         elif isinstance(e, (sp.Min, sp.Max)):
             clamp = _clamp_of(e)
             if clamp is not None:  # its common path: |u| > L false

@@ -102,6 +102,9 @@ def test_bench_runs_it(pd_dob, tmp_path, capsys):
     rows = json.loads((tmp_path / "b.json").read_text())["targets"]
     assert {r["controller"] for r in rows} == {"pd_dob"}
     assert all(r["instructions_mean"] > 50 for r in rows)
+    m4f = [r for r in rows if r["target"] == "cortex-m4f"]
+    assert m4f and all(r["floor_fpu_cycles_mean"] <= r["cycles_mean"]
+                       and r["floor_instructions_mean"] <= r["instructions_mean"] for r in m4f)
 
 
 # -- bad controller files ---------------------------------------------------------------------

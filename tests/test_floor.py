@@ -64,9 +64,25 @@ def test_floor_counts_each_operation_once(params):
     assert ops.reads == {"a", "b", "c", "y", "x", "u", "L"}
 
 
+def test_floor_counts_what_the_printer_prints_for_powers_and_sign():
+    x, y = sp.symbols("x y")
+    ops = _Ops()
+    ops.walk(x**3 + sp.sign(y))  # x*x*x, and sgn(y): two comparisons, two selections
+    assert (ops.n["mul"], ops.n["add"], ops.n["compare_read"], ops.n["select"]) == (2, 1, 2, 2)
+
+
 def test_floor_refuses_an_operation_it_has_no_rule_for():
     with pytest.raises(ValueError, match="no cost rule for sin"):
         _Ops().walk(sp.sin(sp.Symbol("x")))
+
+
+def test_bench_leaves_the_floor_out_for_a_law_it_cannot_count(params, monkeypatch):
+    from firmware_sim import bench
+
+    def refuse(system):
+        raise ValueError("floor: no cost rule for sin: sin(x)")
+    monkeypatch.setattr(bench, "path_floors", refuse)
+    assert bench._floor_fields(params, "asmc_dob", {0: 1}, {}) == {}
 
 
 def test_mean_floor_weights_the_paths(params):
