@@ -334,7 +334,7 @@ def selftest_cost(build: CrossBuild, name: str, step_stack: int) -> dict[str, in
             "stack_bytes": max(painted, at_step + step_stack)}
 
 
-def step_cost(build: CrossBuild, name: str, cases: Sequence[Mapping[str, Sequence]]) -> dict[str, float]:
+def step_cost(build: CrossBuild, name: str, cases: Sequence[Mapping[str, Sequence]]) -> dict[str, Any]:
     """Instructions, cycles and stack of one step over the given raw cases (state and inputs):
     cycles at zero wait states and at the target's flash wait states; how many cases ended
     with each status."""
