@@ -19,32 +19,26 @@ from codegen.derive_control import system_for
 from codegen.params import load_params
 from firmware_sim import drops
 from firmware_sim.floor import floor_of, mean_floor, path_floors
-from firmware_sim.pil import OPT_LEVELS, Emulator, PILController, cross_build
+from firmware_sim.pil import OPT_LEVELS, cross_build, step_cost
 
 
 def measured(params, name: str, floors, work: Path):
-    """Per optimisation level: per path (cycles, instructions) means, the overall means and
-    the case statuses."""
+    """Per optimisation level: per path (cycles, instructions, cases) means, the overall
+    means and the case statuses."""
     drop = work / "drop"
     drops.generate(params, "float32", [name], out=drop)
     cases = drops.vector_cases(params, name, "float32")
     out = {}
     for opt in OPT_LEVELS:
-        ctrl = PILController(Emulator(cross_build(drop, "cortex-m4f", opt, work / opt)), name,
-                             count=True)
+        cost = step_cost(cross_build(drop, "cortex-m4f", opt, work / opt), name, cases)
         per = collections.defaultdict(list)
-        statuses = collections.Counter()
-        for case in cases:
-            ctrl.set_state_values(case["state"])
-            _, status = ctrl.step_values(case["inputs"])
-            statuses[status] += 1
+        for status, instructions, cycles in cost["per_case"]:
             f = floor_of(floors, status)
-            per[f.label if f else "fault"].append((ctrl.cycles[-1].at(0), ctrl.instructions[-1]))
-        n = len(cases)
+            per[f.label if f else "fault"].append((cycles, instructions))
         out[opt] = ({k: (sum(c for c, _ in v) / len(v), sum(i for _, i in v) / len(v), len(v))
                      for k, v in per.items()},
-                    (sum(c.at(0) for c in ctrl.cycles) / n, sum(ctrl.instructions) / n),
-                    statuses)
+                    (cost["cycles_mean"], cost["mean"]),
+                    collections.Counter(status for status, _, _ in cost["per_case"]))
     return out
 
 

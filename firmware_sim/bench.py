@@ -19,6 +19,7 @@ in C; plant-steps per second per core of the scalar C loop and of the batch loop
 """
 from __future__ import annotations
 
+import collections
 import os
 import time
 from pathlib import Path
@@ -90,14 +91,14 @@ def target_costs(params: Params, drops: dict[str, Path], work: Path,
                     "cpu_load_pct": round(100.0 * cost["cycles_worst_ws"] / period_cycles, 3),
                     "selftest_rom_bytes": st["rom_bytes"],
                     "selftest_stack_bytes": st["stack_bytes"],
-                    **(_floor_fields(params, name, cost["statuses"], floors)
+                    **(_floor_fields(params, name, cost["per_case"], floors)
                        if tname == "cortex-m4f" and target.numeric == "float32"
                        and params_binding == "runtime" else {}),
                 })
     return choose_opt(rows)
 
 
-def _floor_fields(params: Params, name: str, statuses: dict[int, int],
+def _floor_fields(params: Params, name: str, per_case: Sequence[tuple[int, int, int]],
                   cache: dict[str, Any]) -> dict[str, float]:
     """The M4F floor of the float32 step (firmware_sim/floor.py) over the same cases: what
     no implementation goes below, and what code that compares and selects in the FPU does
@@ -110,6 +111,7 @@ def _floor_fields(params: Params, name: str, statuses: dict[int, int],
             cache[name] = None
     if cache[name] is None:
         return {}
+    statuses = collections.Counter(status for status, _, _ in per_case)
     cycles, instructions, cycles_fpu = mean_floor(cache[name], statuses)
     return {"floor_cycles_mean": round(cycles, 1), "floor_fpu_cycles_mean": round(cycles_fpu, 1),
             "floor_instructions_mean": round(instructions, 1)}

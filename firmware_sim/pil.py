@@ -336,15 +336,14 @@ def selftest_cost(build: CrossBuild, name: str, step_stack: int) -> dict[str, in
 
 def step_cost(build: CrossBuild, name: str, cases: Sequence[Mapping[str, Sequence]]) -> dict[str, Any]:
     """Instructions, cycles and stack of one step over the given raw cases (state and inputs):
-    cycles at zero wait states and at the target's flash wait states; how many cases ended
-    with each status."""
+    cycles at zero wait states and at the target's flash wait states; ``per_case``: each
+    case's (status, instructions, cycles at zero wait states), in order."""
     emu = Emulator(build)
     ctrl = PILController(emu, name, count=True)
-    statuses: dict[int, int] = {}
+    statuses = []
     for case in cases:
         ctrl.set_state_values(case["state"])
-        _, status = ctrl.step_values(case["inputs"])
-        statuses[status] = statuses.get(status, 0) + 1
+        statuses.append(ctrl.step_values(case["inputs"])[1])
     n = ctrl.instructions
     ws = build.target.wait_states
     c0 = [c.at(0) for c in ctrl.cycles]
@@ -352,4 +351,4 @@ def step_cost(build: CrossBuild, name: str, cases: Sequence[Mapping[str, Sequenc
     return {"mean": sum(n) / len(n), "worst": max(n), "stack_measured": max(ctrl.stack),
             "cycles_mean": sum(c0) / len(c0), "cycles_worst": max(c0),
             "cycles_mean_ws": sum(cw) / len(cw), "cycles_worst_ws": max(cw),
-            "wait_states": ws, "statuses": statuses}
+            "wait_states": ws, "per_case": list(zip(statuses, n, c0))}

@@ -8,7 +8,7 @@ from codegen import controllers
 from codegen.derive_control import system_for
 from firmware_sim import drops as drops_mod
 from firmware_sim.floor import FAULT_BITS, _Ops, floor_of, mean_floor, path_floors
-from firmware_sim.pil import OPT_LEVELS, Emulator, PILController, cross_build, toolchain
+from firmware_sim.pil import OPT_LEVELS, cross_build, step_cost, toolchain
 
 CONTROLLERS = controllers.names()
 
@@ -27,17 +27,14 @@ def test_no_case_costs_less_than_its_floor(m4f_builds, params, name):
     assert len(floors) >= 2  # the gates split the step
     cases = drops_mod.vector_cases(params, name, "float32")
     for opt, build in m4f_builds.items():
-        ctrl = PILController(Emulator(build), name, count=True)
         taken = set()
-        for i, case in enumerate(cases):
-            ctrl.set_state_values(case["state"])
-            _, status = ctrl.step_values(case["inputs"])
+        for i, (status, instructions, cycles) in enumerate(step_cost(build, name, cases)
+                                                           ["per_case"]):
             f = floor_of(floors, status)
             if f is None:
                 assert status & FAULT_BITS
                 continue
             taken.add(f.label)
-            cycles, instructions = ctrl.cycles[-1].at(0), ctrl.instructions[-1]
             assert cycles >= f.cycles_fpu >= f.cycles, (opt, i, f.label, cycles, f.cycles_fpu)
             assert instructions >= f.instructions, (opt, i, f.label, instructions,
                                                     f.instructions)
@@ -82,7 +79,7 @@ def test_bench_leaves_the_floor_out_for_a_law_it_cannot_count(params, monkeypatc
     def refuse(system):
         raise ValueError("floor: no cost rule for sin: sin(x)")
     monkeypatch.setattr(bench, "path_floors", refuse)
-    assert bench._floor_fields(params, "asmc_dob", {0: 1}, {}) == {}
+    assert bench._floor_fields(params, "asmc_dob", [(0, 200, 300)], {}) == {}
 
 
 def test_mean_floor_weights_the_paths(params):

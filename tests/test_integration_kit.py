@@ -156,7 +156,8 @@ def _make(work: Path, target: str, variant: str, *, call: int, drop: Path, cc="g
     (d / "Makefile").write_text(MAKEFILE.format(drop=drop, cflags=cflags))
     ctype = _manifest(drop)["controllers"]["asmc_dob"]["inputs"][0]["ctype"]
     ar = "ar" if cc == "gcc" else cc.replace("gcc", "ar")
-    _run(["make", "-s", "-C", str(d), *([] if default_goal else [target]), f"CC={cc}", f"AR={ar}", f"CALL={call}",
+    goal = [] if default_goal else [target]
+    _run(["make", "-s", "-C", str(d), *goal, f"CC={cc}", f"AR={ar}", f"CALL={call}",
           f"SENSORS={sensors}", f"DEV_T={ctype}", f"LDFLAGS={ldflags}", f"EXTRA={extra}",
           *overrides])
     return d / target
